@@ -1,0 +1,12 @@
+"""Public constants of the environment: customer status codes and the depot node."""
+
+# Customer status codes (SPEC section 2). Stored as int32 in `State.status`.
+HIDDEN = 0  # a dynamic request not yet revealed (reveal time > now)
+PENDING = 1  # revealed and waiting for a vehicle
+SERVED = 2  # visited by its due time: +price
+LATE = 3  # visited after its due time: -penalty
+EXPIRED = 4  # never visited in time (due passed while pending, or left at the end): -penalty
+
+STATUS_NAMES = ("hidden", "pending", "served", "late", "expired")
+
+DEPOT = 0  # node 0 is the depot; customers are nodes 1..N

@@ -1,0 +1,302 @@
+"""The PO-VRPTW environment: a pure, jit-able discrete-event simulation (SPEC section 2)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxvrp.config import EnvConfig
+from jaxvrp.constants import DEPOT, EXPIRED, HIDDEN, LATE, PENDING, SERVED
+from jaxvrp.generator import generate_instance
+from jaxvrp.observation import build_observation, node_positions, rank_of, squared_norm
+from jaxvrp.types import Instance, Observation, State, TimeStep
+
+
+class VRPTW:
+    """Multi-vehicle routing with time windows, stochastic travel and dynamic requests,
+    seen by each vehicle through its k-nearest neighbourhood.
+
+    One `step` is one decision of one vehicle; the clock then jumps to the next vehicle
+    that becomes free (discrete-event simulation). Single-instance and pure: `jax.vmap`
+    `init`/`step` for batches.
+
+    - Observation (`jaxvrp.types.Observation`): the acting vehicle's position and the
+      clock, the depot, its k2 nearest PENDING customers [K2, 8] and k1 nearest other
+      vehicles [K1, 5], nearest first, with `customer_nodes [K2]`, `vehicle_ids [K1]`,
+      their masks and `action_mask [1+K2]` (slot 0 = depot, always valid). The fully
+      observable view of the same state is `observe(state, M-1, N)`.
+    - Action: a node, int32 scalar: 0 = depot, 1..N = customers. A node outside the
+      action mask is executed as "depot" and flagged in `extras["invalid_action"]`.
+    - Reward: +price for an on-time visit, -penalty for a late visit or an expired
+      customer, credited to the step during which it happened (float32 scalar).
+    - Termination: every vehicle done, or no customer HIDDEN or PENDING; the rest then
+      expire. Later steps are no-ops with reward 0. At most `config.max_steps` decisions.
+
+    Example:
+        env = VRPTW(EnvConfig(num_customers=50, num_vehicles=10))
+        keys = jax.random.split(jax.random.key(0), 512)
+        state, ts = jax.vmap(env.reset, in_axes=(0, None, None))(keys, 9, 20)
+        node = ts.observation.customer_nodes[:, 0]  # nearest customer (0 = depot if none)
+        state, ts = jax.jit(jax.vmap(env.step))(state, node)
+    """
+
+    def __init__(self, config: EnvConfig | None = None):
+        self.config = config if config is not None else EnvConfig()
+
+    def __repr__(self) -> str:
+        return f"VRPTW({self.config})"
+
+    # ------------------------------------------------------------------ public API
+
+    def generate(self, key: jax.Array) -> Instance:
+        """A random instance (SPEC section 1). Consumes `key`."""
+        return generate_instance(self.config, key)
+
+    def reset(self, key: jax.Array, k1, k2) -> tuple[State, TimeStep]:
+        """`init` on a freshly generated instance. Consumes `key`."""
+        return self.init(self.generate(key), k1, k2)
+
+    def init(self, instance: Instance, k1, k2) -> tuple[State, TimeStep]:
+        """Starts an episode: every vehicle at the depot at t = 0, then advances to the
+        first decision and observes it with (k1, k2).
+
+        k1 in [0, K1] and k2 in [1, K2] (K1, K2 = `config.K1`, `config.K2`): concrete
+        values outside raise `ValueError`; traced values are clipped into range.
+        """
+        cfg = self.config
+        self._check_instance(instance)
+        k1 = _as_k(k1, "k1", 0, cfg.K1, "EnvConfig.max_k1")
+        k2 = _as_k(k2, "k2", 1, cfg.K2, "EnvConfig.max_k2")
+        instance = jax.tree.map(jnp.asarray, instance)
+        m, n = cfg.num_vehicles, cfg.num_customers
+        state = State(
+            instance=instance.replace(has_tw=instance.has_tw.astype(bool)),
+            time=jnp.zeros((), jnp.float32),
+            vehicle=jnp.zeros((), jnp.int32),
+            vehicle_node=jnp.zeros((m,), jnp.int32),
+            vehicle_avail=jnp.zeros((m,), jnp.float32),
+            vehicle_done=jnp.zeros((m,), bool),
+            status=jnp.full((n,), HIDDEN, jnp.int32),
+            k1=k1,
+            k2=k2,
+            total_reward=jnp.zeros((), jnp.float32),
+            step_count=jnp.zeros((), jnp.int32),
+            done=jnp.zeros((), bool),
+        )
+        state, reward = self._advance(state)
+        state = state.replace(total_reward=reward)
+        return state, self._timestep(state, reward, jnp.zeros((), bool))
+
+    def step(self, state: State, node: jax.Array) -> tuple[State, TimeStep]:
+        """Executes `node` for the acting vehicle, then advances to the next decision.
+        Deterministic; a no-op (reward 0) once the episode has ended."""
+        node = jnp.asarray(node, jnp.int32)
+        moved, reward, valid = self._execute(state, node)
+        moved, advance_reward = self._advance(moved)
+        reward = reward + advance_reward
+        moved = moved.replace(
+            total_reward=state.total_reward + reward, step_count=state.step_count + 1
+        )
+        live = ~state.done
+        # Select the dynamic fields only: the instance never changes, copying it is waste.
+        dynamic = lambda s: s.replace(instance=None)  # noqa: E731
+        kept = jax.tree.map(lambda a, b: jnp.where(live, a, b), dynamic(moved), dynamic(state))
+        new_state = kept.replace(instance=state.instance)
+        reward = jnp.where(live, reward, 0.0)
+        return new_state, self._timestep(new_state, reward, live & ~valid)
+
+    def observe(
+        self, state: State, k1, k2, *, max_k1: int | None = None, max_k2: int | None = None
+    ) -> Observation:
+        """The acting vehicle's view of `state` with k1 vehicles and k2 customers.
+
+        Buffers have `max_k1` x `max_k2` slots (static; default `config.K1`, `config.K2`,
+        enlarged to a larger concrete k1 / k2, so `observe(state, M-1, N)` is the fully
+        observable view). Concrete k outside [0, M-1] / [1, N] (or above an explicit
+        buffer) raise `ValueError`; traced k are clipped to the buffer.
+        """
+        cfg = self.config
+        b1 = _buffer(k1, max_k1, cfg.K1, cfg.num_vehicles - 1, "max_k1")
+        b2 = _buffer(k2, max_k2, cfg.K2, cfg.num_customers, "max_k2")
+        k1 = _as_k(k1, "k1", 0, b1, "max_k1")
+        k2 = _as_k(k2, "k2", 1, b2, "max_k2")
+        return build_observation(state, k1, k2, b1, b2)
+
+    def observe_full(self, state: State) -> Observation:
+        """The fully observable (expert / critic) view: k1 = M-1, k2 = N."""
+        return self.observe(state, self.config.num_vehicles - 1, self.config.num_customers)
+
+    def check_k(self, k1, k2) -> None:
+        """Raises `ValueError` unless concrete k1 (scalar or array) lie in [0, K1] and
+        k2 in [1, K2]; traced values are not checked (`init` clips them)."""
+        cfg = self.config
+        for k, name, lo, hi, buf in (
+            (k1, "k1", 0, cfg.K1, "max_k1"),
+            (k2, "k2", 1, cfg.K2, "max_k2"),
+        ):
+            if _is_traced(k):
+                continue
+            value = np.asarray(k)
+            if not np.issubdtype(value.dtype, np.integer):
+                raise ValueError(
+                    f"{name} must be integers in [{lo}, {hi}]; got dtype {value.dtype}"
+                )
+            if value.size and (value.min() < lo or value.max() > hi):
+                raise ValueError(
+                    f"{name} must be in [{lo}, {hi}] (the buffer size is set by "
+                    f"EnvConfig.{buf}); got values in [{value.min()}, {value.max()}]"
+                )
+
+    @property
+    def max_steps(self) -> int:
+        return self.config.max_steps
+
+    # ------------------------------------------------------------------ dynamics
+
+    def _execute(self, state: State, node: jax.Array) -> tuple[State, jax.Array, jax.Array]:
+        """Applies `node` for the acting vehicle (SPEC section 2, items 3 and 4).
+
+        Returns the state, the action's reward and whether `node` was allowed (a node
+        outside the action mask is executed as the depot)."""
+        cfg = self.config
+        inst = state.instance
+        n = cfg.num_customers
+        t, v = state.time, state.vehicle
+        here = state.vehicle_node[v]
+        pos = node_positions(state)[here]
+        sq = squared_norm(inst.customer_xy - pos)  # [N]
+        pending = state.status == PENDING
+
+        # Allowed: the depot, or a PENDING customer among the k2 nearest.
+        j = jnp.clip(node - 1, 0, n - 1)
+        is_customer = (node >= 1) & (node <= n)
+        in_view = rank_of(sq, pending, j) < state.k2
+        allowed = (node == DEPOT) | (is_customer & pending[j] & in_view)
+        to_customer = is_customer & allowed
+        node = jnp.where(to_customer, node, DEPOT)
+
+        dist = jnp.sqrt(jnp.where(to_customer, sq[j], squared_norm(inst.depot_xy - pos)))
+        arrival = t + dist / inst.speed[v, node]
+
+        on_time = arrival <= inst.due[j]
+        served_free = jnp.maximum(arrival, inst.ready[j]) + inst.service[j]
+        customer_avail = jnp.where(on_time, served_free, arrival)
+        customer_reward = jnp.where(on_time, inst.price[j], -cfg.penalty)
+        outcome = jnp.where(on_time, SERVED, LATE)
+
+        hidden = state.status == HIDDEN
+        any_hidden = jnp.any(hidden)
+        next_reveal = jnp.min(jnp.where(hidden, inst.reveal, jnp.inf))
+        wait = here == DEPOT  # the depot chosen while at the depot
+        depot_avail = jnp.where(wait, jnp.where(any_hidden, next_reveal, t), arrival)
+        finished = wait & ~any_hidden
+
+        avail = jnp.where(to_customer, customer_avail, depot_avail)
+        done_v = (~to_customer & finished) | (avail >= cfg.horizon)
+        reward = jnp.where(to_customer, customer_reward, 0.0)
+
+        is_v = jnp.arange(cfg.num_vehicles) == v
+        is_j = (jnp.arange(n) == j) & to_customer
+        state = state.replace(
+            vehicle_node=jnp.where(is_v, node, state.vehicle_node),
+            vehicle_avail=jnp.where(is_v, avail, state.vehicle_avail),
+            vehicle_done=jnp.where(is_v, done_v, state.vehicle_done),
+            status=jnp.where(is_j, outcome, state.status),
+        )
+        return state, reward, allowed
+
+    def _advance(self, state: State) -> tuple[State, jax.Array]:
+        """Moves to the next decision: acting vehicle, clock, reveals, expiries, end
+        (SPEC section 2, items 1, 2 and 5). Returns the state and the penalties."""
+        cfg = self.config
+        inst = state.instance
+        active = ~state.vehicle_done
+        any_active = jnp.any(active)
+        avail = jnp.where(active, state.vehicle_avail, jnp.inf)
+        candidate = jnp.argmin(avail).astype(jnp.int32)
+        vehicle = jnp.where(any_active, candidate, state.vehicle)
+        time = jnp.where(any_active, jnp.maximum(state.time, jnp.min(avail)), state.time)
+
+        status = jnp.where((state.status == HIDDEN) & (inst.reveal <= time), PENDING, state.status)
+        expired = (status == PENDING) & (inst.due < time)
+        status = jnp.where(expired, EXPIRED, status)
+        open_ = (status == HIDDEN) | (status == PENDING)
+        done = ~any_active | ~jnp.any(open_)
+        left = open_ & done
+        status = jnp.where(left, EXPIRED, status)
+        penalty = cfg.penalty * jnp.sum(expired | left).astype(jnp.float32)
+        state = state.replace(vehicle=vehicle, time=time, status=status, done=done)
+        return state, -penalty
+
+    def _timestep(self, state: State, reward: jax.Array, invalid: jax.Array) -> TimeStep:
+        obs = build_observation(state, state.k1, state.k2, self.config.K1, self.config.K2)
+        return TimeStep(
+            observation=obs,
+            reward=jnp.asarray(reward, jnp.float32),
+            done=state.done,
+            extras={"invalid_action": invalid},
+        )
+
+    # ------------------------------------------------------------------ validation
+
+    def _check_instance(self, instance: Instance) -> None:
+        n, m = self.config.num_customers, self.config.num_vehicles
+        expected = {
+            "depot_xy": (2,),
+            "customer_xy": (n, 2),
+            "ready": (n,),
+            "due": (n,),
+            "service": (n,),
+            "has_tw": (n,),
+            "price": (n,),
+            "reveal": (n,),
+            "speed": (m, n + 1),
+        }
+        if not isinstance(instance, Instance):
+            raise ValueError(f"instance must be a jaxvrp.Instance; got {type(instance).__name__}")
+        for name, shape in expected.items():
+            got = tuple(np.shape(getattr(instance, name)))
+            if got != shape:
+                raise ValueError(
+                    f"instance.{name} must have shape {shape} for N={n}, M={m} "
+                    f"(a single instance; vmap init for batches); got {got}"
+                )
+
+
+def _is_traced(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+def _as_k(k, name: str, lo: int, hi: int, buffer_name: str) -> jax.Array:
+    """k as an int32 scalar: validated if concrete, clipped if traced."""
+    if np.ndim(k) != 0:
+        raise ValueError(f"{name} must be a scalar integer; got shape {np.shape(k)}")
+    if _is_traced(k):
+        if not jnp.issubdtype(k.dtype, jnp.integer):
+            raise ValueError(f"{name} must be an integer; got dtype {k.dtype}")
+        return jnp.clip(k, lo, hi).astype(jnp.int32)
+    value = np.asarray(k)
+    if not np.issubdtype(value.dtype, np.integer):
+        raise ValueError(f"{name} must be an integer in [{lo}, {hi}]; got {k!r}")
+    if not lo <= int(value) <= hi:
+        raise ValueError(
+            f"{name} must be in [{lo}, {hi}] (the buffer size is set by {buffer_name}); "
+            f"got {int(value)}"
+        )
+    return jnp.asarray(int(value), jnp.int32)
+
+
+def _buffer(k, explicit: int | None, default: int, full: int, name: str) -> int:
+    """Static buffer size for `observe`: explicit, else the config's, grown to a concrete k."""
+    if explicit is not None:
+        if not isinstance(explicit, int) or not 0 <= explicit <= full:
+            raise ValueError(f"{name} must be an int in [0, {full}]; got {explicit!r}")
+        return explicit
+    if _is_traced(k) or np.ndim(k) != 0:
+        return default
+    try:
+        value = int(np.asarray(k))
+    except (TypeError, ValueError):
+        return default
+    return min(max(default, value), full) if value <= full else default

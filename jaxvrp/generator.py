@@ -1,0 +1,58 @@
+"""Random instances from the paper's Tables I and II (SPEC section 1)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxvrp.config import EnvConfig
+from jaxvrp.types import Instance
+
+
+def generate_instance(config: EnvConfig, key: jax.Array) -> Instance:
+    """Samples one instance. Consumes `key`.
+
+    Integer quantities (coordinates, service times, ready times, widths, reveal times)
+    are discrete uniforms on integer ranges, stored as float32. Speeds are sampled once
+    for every (vehicle, destination node) pair, so `step` needs no randomness.
+    """
+    n, m, h, v = config.num_customers, config.num_vehicles, config.horizon, config.mean_speed
+    keys = jax.random.split(key, 10)
+    grid = config.grid_size
+    depot_xy = jax.random.randint(keys[0], (2,), 0, grid + 1).astype(jnp.float32)
+    customer_xy = jax.random.randint(keys[1], (n, 2), 0, grid + 1).astype(jnp.float32)
+
+    p_tw = jax.random.choice(keys[2], jnp.asarray(config.p_tw_choices, jnp.float32))
+    has_tw = jax.random.bernoulli(keys[3], p_tw, (n,))
+    s_lo, s_hi = config.service_range
+    service = jax.random.randint(keys[4], (n,), s_lo, s_hi + 1).astype(jnp.float32)
+
+    depot_dist = jnp.linalg.norm(customer_xy - depot_xy, axis=-1)
+    t_max = h - depot_dist / v - service
+    ready_hi = jnp.floor(jnp.maximum(t_max, 0.0)).astype(jnp.int32)
+    ready_tw = jax.random.randint(keys[5], (n,), 0, ready_hi + 1).astype(jnp.float32)
+    w_lo, w_hi = config.window_range
+    width = jax.random.randint(keys[6], (n,), w_lo, w_hi + 1).astype(jnp.float32)
+    ready = jnp.where(has_tw, ready_tw, 0.0)
+    due = jnp.where(has_tw, jnp.minimum(ready_tw + width, h), h)
+
+    factors = jnp.asarray(config.fleet_factors, jnp.float32)[:, None]
+    noise = jax.random.normal(keys[7], (m, n + 1))
+    speed = jnp.maximum(v * factors + config.speed_std * noise, config.min_speed_ratio * v)
+
+    is_dynamic = jax.random.bernoulli(keys[8], config.dynamic_ratio, (n,))
+    reveal_hi = jnp.where(has_tw, jnp.floor(ready), jnp.floor(h / 2)).astype(jnp.int32)
+    reveal_dyn = jax.random.randint(keys[9], (n,), 0, reveal_hi + 1).astype(jnp.float32)
+    reveal = jnp.where(is_dynamic, reveal_dyn, 0.0)
+
+    return Instance(
+        depot_xy=depot_xy,
+        customer_xy=customer_xy,
+        ready=ready,
+        due=due,
+        service=service,
+        has_tw=has_tw,
+        price=jnp.full((n,), config.price, jnp.float32),
+        reveal=reveal,
+        speed=speed.astype(jnp.float32),
+    )

@@ -1,0 +1,133 @@
+"""The k-nearest observation of the acting vehicle (SPEC section 3).
+
+Built without sort, top_k or [C, C] intermediates, which are slow on XLA:CPU: a
+candidate's rank (the number of candidates strictly nearer, ties to the lower index)
+is accumulated over a Python-unrolled loop of elementwise compares that XLA fuses
+into one kernel; slot s then takes the row of the candidate of rank s.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxvrp.constants import PENDING
+from jaxvrp.types import Observation, State
+
+
+def node_positions(state: State) -> jax.Array:
+    """[N+1, 2] float32: depot then customers."""
+    inst = state.instance
+    return jnp.concatenate([inst.depot_xy[None], inst.customer_xy], axis=0)
+
+
+def squared_norm(xy: jax.Array) -> jax.Array:
+    """[...] squared length of [..., 2] vectors (explicit adds: XLA:CPU routes tiny
+    float reductions through slow library calls)."""
+    return xy[..., 0] * xy[..., 0] + xy[..., 1] * xy[..., 1]
+
+
+def acting_position(state: State) -> jax.Array:
+    """[2] float32: position of the acting vehicle's node."""
+    return node_positions(state)[state.vehicle_node[state.vehicle]]
+
+
+def nearest_ranks(sq_dist: jax.Array, candidate: jax.Array) -> jax.Array:
+    """[C] int32: rank of each candidate by (squared distance, index), counting only
+    candidates; non-candidates get rank C."""
+    c = sq_dist.shape[0]
+    big = jnp.finfo(sq_dist.dtype).max
+    key = jnp.where(candidate, sq_dist, big)
+    idx = jnp.arange(c)
+    rank = jnp.zeros((c,), jnp.int32)
+    for i in range(c):  # unrolled: one fused elementwise kernel, no [C, C] temporary
+        nearer = (key[i] < key) | ((key[i] == key) & (i < idx))
+        rank = rank + (nearer & candidate[i]).astype(jnp.int32)
+    return jnp.where(candidate, rank, c)
+
+
+def rank_of(sq_dist: jax.Array, candidate: jax.Array, i: jax.Array) -> jax.Array:
+    """[] int32: the rank `nearest_ranks` gives candidate `i`, in O(C)."""
+    d_i = sq_dist[i]
+    idx = jnp.arange(sq_dist.shape[0])
+    nearer = (sq_dist < d_i) | ((sq_dist == d_i) & (idx < i))
+    return jnp.sum(nearer & candidate, dtype=jnp.int32)
+
+
+def slot_indices(rank: jax.Array, k: jax.Array, num_slots: int) -> tuple[jax.Array, jax.Array]:
+    """([S] int32, [S] bool): the candidate index in each slot and whether the slot is
+    filled; slot s holds the candidate of rank s for s < k."""
+    slots = jnp.arange(num_slots)
+    index = jnp.zeros((num_slots,), jnp.int32)
+    filled = jnp.zeros((num_slots,), bool)
+    for j in range(rank.shape[0]):  # unrolled, fused
+        hit = rank[j] == slots
+        index = index + jnp.where(hit, j, 0)
+        filled = filled | hit
+    return index, filled & (slots < k)
+
+
+def _take_rows(table: jax.Array, index: jax.Array, filled: jax.Array) -> jax.Array:
+    """[S, F]: rows of `table` [C, F] at `index`, zeros where not filled."""
+    rows = jnp.take(table, index, axis=0, mode="clip")
+    return jnp.where(filled[:, None], rows, 0.0)
+
+
+def build_observation(
+    state: State, k1: jax.Array, k2: jax.Array, max_k1: int, max_k2: int
+) -> Observation:
+    """The acting vehicle's view with k1 vehicles and k2 customers in static buffers
+    of `max_k1` and `max_k2` slots. k1, k2 must already lie in [0, max_k1], [1, max_k2]."""
+    inst = state.instance
+    t = state.time
+    v = state.vehicle
+    positions = node_positions(state)
+    pos = positions[state.vehicle_node[v]]  # [2]
+
+    # Customers: the k2 nearest PENDING ones.
+    rel = inst.customer_xy - pos  # [N, 2]
+    sq = squared_norm(rel)
+    cust_index, cust_filled = slot_indices(nearest_ranks(sq, state.status == PENDING), k2, max_k2)
+    table = jnp.concatenate(
+        [
+            rel,
+            jnp.sqrt(sq)[:, None],
+            (inst.ready - t)[:, None],
+            (inst.due - t)[:, None],
+            inst.service[:, None],
+            inst.has_tw.astype(jnp.float32)[:, None],
+            inst.price[:, None],
+        ],
+        axis=1,
+    )  # [N, 8]
+    customer_features = _take_rows(table, cust_index, cust_filled)
+
+    # Vehicles: the k1 nearest others, done ones included.
+    m = state.vehicle_node.shape[0]
+    vrel = positions[state.vehicle_node] - pos  # [M, 2]
+    vsq = squared_norm(vrel)
+    veh_index, veh_filled = slot_indices(nearest_ranks(vsq, jnp.arange(m) != v), k1, max_k1)
+    vtable = jnp.concatenate(
+        [
+            vrel,
+            jnp.sqrt(vsq)[:, None],
+            (state.vehicle_avail - t)[:, None],
+            state.vehicle_done.astype(jnp.float32)[:, None],
+        ],
+        axis=1,
+    )  # [M, 5]
+    vehicle_features = _take_rows(vtable, veh_index, veh_filled)
+
+    depot_rel = inst.depot_xy - pos
+    return Observation(
+        self_features=jnp.stack([pos[0], pos[1], t]),
+        depot_features=jnp.concatenate([depot_rel, jnp.sqrt(squared_norm(depot_rel))[None]]),
+        customer_features=customer_features,
+        customer_nodes=jnp.where(cust_filled, cust_index + 1, 0),
+        customer_mask=cust_filled,
+        action_mask=jnp.concatenate([jnp.ones((1,), bool), cust_filled]),
+        vehicle_features=vehicle_features,
+        vehicle_ids=jnp.where(veh_filled, veh_index, 0),
+        vehicle_mask=veh_filled,
+        vehicle=v,
+    )

@@ -1,0 +1,133 @@
+"""One `lax.scan` rollout for every use: heuristics, training stages, evaluation."""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple, Protocol
+
+import jax
+import jax.numpy as jnp
+
+from jaxvrp.env import VRPTW
+from jaxvrp.types import Observation, State, TimeStep
+
+
+class Policy(Protocol):
+    """`policy(key, state, timestep, carry) -> (node, info, carry)` for ONE instance.
+
+    `key` is a fresh PRNG key for this decision; `state` is the full environment state
+    (a partially observable policy must read only `timestep.observation`, a fully
+    observable one may call `env.observe_full(state)`); `node` is an int32 scalar
+    (0 = depot, 1..N = customer); `info` is any pytree recorded per decision (log-prob,
+    logits, ...); `carry` is threaded through the episode (per-episode caches, recurrent
+    state; `None` if unused).
+    """
+
+    def __call__(
+        self, key: jax.Array, state: State, timestep: TimeStep, carry: Any
+    ) -> tuple[jax.Array, Any, Any]: ...
+
+
+class Trajectory(NamedTuple):
+    """Per-decision record of a rollout, [T] (or [B, T] from `rollout`)."""
+
+    action: jax.Array  # [T] int32: node the policy chose (before any invalid -> depot)
+    reward: jax.Array  # [T] float32: timestep reward (0 after the end)
+    done: jax.Array  # [T] bool: the episode has ended after this step
+    valid: jax.Array  # [T] bool: a live decision (the episode had not ended before it)
+    vehicle: jax.Array  # [T] int32: the acting vehicle
+    time: jax.Array  # [T] float32, minutes: the clock at the decision
+    invalid_action: jax.Array  # [T] bool: the action was outside the mask
+    info: Any  # [T, ...] pytree returned by the policy
+    observation: Observation | None  # [T, ...] the acting vehicle's view, if recorded
+    full_observation: Observation | None  # [T, ...] the FO view, if recorded
+
+
+def rollout(
+    env: VRPTW,
+    policy: Policy,
+    key: jax.Array,
+    state: State,
+    timestep: TimeStep,
+    carry: Any = None,
+    *,
+    num_steps: int | None = None,
+    record_observations: bool = False,
+    record_full_observations: bool = False,
+) -> tuple[State, TimeStep, Trajectory]:
+    """Runs a batch of episodes for `num_steps` decisions (default `env.max_steps`).
+
+    `state`, `timestep` and `carry` carry a leading batch axis B; `policy` and
+    `env.step` are single-instance functions, vmapped here. One fixed-length
+    `lax.scan`: steps after an episode's end are no-ops marked `valid = False`, and once
+    every episode of the batch has ended the remaining iterations skip the work (a
+    batch-level `lax.cond`, so the result is the same, only cheaper). Consumes `key`.
+    Returns the final state and timestep [B] and the trajectory [B, T]. Jit it at the
+    call site.
+    """
+    num_steps = env.max_steps if num_steps is None else num_steps
+    batch = state.time.shape[0]
+    instance_keys = jax.random.split(key, batch)
+
+    def decide(key, state, timestep, carry):
+        node, info, carry = policy(key, state, timestep, carry)
+        next_state, next_timestep = env.step(state, node)
+        record = Trajectory(
+            action=jnp.asarray(node, jnp.int32),
+            reward=next_timestep.reward,
+            done=next_timestep.done,
+            valid=~state.done,
+            vehicle=state.vehicle,
+            time=state.time,
+            invalid_action=next_timestep.extras["invalid_action"],
+            info=info,
+            observation=timestep.observation if record_observations else None,
+            full_observation=env.observe_full(state) if record_full_observations else None,
+        )
+        return (next_state, next_timestep, carry), record
+
+    batched_decide = jax.vmap(decide)
+
+    def live_step(loop, t):
+        state, timestep, carry = loop
+        keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(instance_keys, t)
+        return batched_decide(keys, state, timestep, carry)
+
+    def idle_step(loop, t):
+        # Same shapes as a live step; every episode has ended, so nothing changes.
+        _, record = jax.eval_shape(live_step, loop, t)
+        state, timestep, _ = loop
+        zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), record)
+        zeros = zeros._replace(
+            done=jnp.ones_like(zeros.done),
+            vehicle=state.vehicle,
+            time=state.time,
+            observation=timestep.observation if record_observations else None,
+            full_observation=(
+                jax.vmap(env.observe_full)(state) if record_full_observations else None
+            ),
+        )
+        timestep = timestep.replace(
+            reward=jnp.zeros_like(timestep.reward),
+            extras=jax.tree.map(jnp.zeros_like, timestep.extras),
+        )
+        return (state, timestep, loop[2]), zeros
+
+    def body(loop, t):
+        return jax.lax.cond(jnp.all(loop[0].done), idle_step, live_step, loop, t)
+
+    (state, timestep, _), trajectory = jax.lax.scan(
+        body, (state, timestep, carry), jnp.arange(num_steps)
+    )
+    # scan stacks time first: [T, B, ...] -> [B, T, ...]
+    trajectory = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), trajectory)
+    return state, timestep, trajectory
+
+
+def batch_reset(env: VRPTW, key: jax.Array, batch_size: int, k1, k2) -> tuple[State, TimeStep]:
+    """`batch_size` fresh episodes: `env.reset` vmapped. k1, k2 are scalars or [B]
+    arrays (per-instance k). Consumes `key`."""
+    env.check_k(k1, k2)
+    keys = jax.random.split(key, batch_size)
+    k1 = jnp.broadcast_to(jnp.asarray(k1, jnp.int32), (batch_size,))
+    k2 = jnp.broadcast_to(jnp.asarray(k2, jnp.int32), (batch_size,))
+    return jax.vmap(env.reset)(keys, k1, k2)
