@@ -1,0 +1,55 @@
+"""Shared fixtures: a tiny hand-built instance whose episodes are worked out on paper."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import pytest
+
+from jaxvrp import VRPTW, EnvConfig, Instance
+
+TINY_CONFIG = EnvConfig(num_customers=4, num_vehicles=2, horizon=100.0)
+
+
+def make_instance(config, depot, customers, ready, due, service, reveal, has_tw=None, speed=1.0):
+    """An Instance from plain lists; one speed for every (vehicle, node) unless an array."""
+    n, m = config.num_customers, config.num_vehicles
+    has_tw = [True] * n if has_tw is None else has_tw
+    speed = jnp.broadcast_to(jnp.asarray(speed, jnp.float32), (m, n + 1))
+    return Instance(
+        depot_xy=jnp.asarray(depot, jnp.float32),
+        customer_xy=jnp.asarray(customers, jnp.float32),
+        ready=jnp.asarray(ready, jnp.float32),
+        due=jnp.asarray(due, jnp.float32),
+        service=jnp.asarray(service, jnp.float32),
+        has_tw=jnp.asarray(has_tw, bool),
+        price=jnp.ones((n,), jnp.float32),
+        reveal=jnp.asarray(reveal, jnp.float32),
+        speed=speed,
+    )
+
+
+@pytest.fixture
+def tiny_env():
+    return VRPTW(TINY_CONFIG)
+
+
+@pytest.fixture
+def tiny_instance():
+    """Depot (0, 0), speed 1 km/min everywhere, horizon 100.
+
+    customer (node) | position | ready | due | service | reveal
+    1               | (3, 4)   | 10    | 50  | 5       | 0      5 km from the depot
+    2               | (0, 10)  | 0     | 8   | 3       | 0      10 km: unreachable by 8
+    3               | (6, 8)   | 0     | 20  | 4       | 0      10 km
+    4               | (0, 4)   | 0     | 100 | 5       | 30     dynamic, no window
+    """
+    return make_instance(
+        TINY_CONFIG,
+        depot=[0, 0],
+        customers=[[3, 4], [0, 10], [6, 8], [0, 4]],
+        ready=[10, 0, 0, 0],
+        due=[50, 8, 20, 100],
+        service=[5, 3, 4, 5],
+        reveal=[0, 0, 0, 30],
+        has_tw=[True, True, True, False],
+    )

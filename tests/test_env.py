@@ -1,0 +1,320 @@
+"""Hand-worked episodes of the tiny instance, and the API's contract (SPEC sections 2, 3, 7)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import TINY_CONFIG, make_instance
+
+from jaxvrp import EXPIRED, HIDDEN, LATE, PENDING, SERVED, VRPTW, EnvConfig
+
+
+def _snapshot(state, ts):
+    return dict(
+        t=float(state.time),
+        v=int(state.vehicle),
+        r=float(ts.reward),
+        done=bool(ts.done),
+        status=np.asarray(state.status).tolist(),
+        avail=np.asarray(state.vehicle_avail).tolist(),
+        node=np.asarray(state.vehicle_node).tolist(),
+        vdone=np.asarray(state.vehicle_done).tolist(),
+    )
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_hand_worked_episode(tiny_env, tiny_instance, jit):
+    """Arrival, waiting for the ready time, a late visit, returns, depot waits until the
+    next reveal, a reveal, an expiry and the end when nothing is open."""
+    step = jax.jit(tiny_env.step) if jit else tiny_env.step
+    state, ts = tiny_env.init(tiny_instance, 1, 4)
+    # t=0: both vehicles free at 0 -> vehicle 0 (lowest index); 1-3 revealed, 4 hidden.
+    assert _snapshot(state, ts) == dict(
+        t=0.0, v=0, r=0.0, done=False, status=[PENDING, PENDING, PENDING, HIDDEN],
+        avail=[0.0, 0.0], node=[0, 0], vdone=[False, False],
+    )  # fmt: skip
+    # The depot is 0 km away from every vehicle: observed customers sorted by distance.
+    assert np.asarray(ts.observation.customer_nodes).tolist() == [1, 2, 3, 0]
+
+    # v0 -> 1: arrival 5, waits for ready 10, serves 10..15: +1. Next: v1 at t=0.
+    state, ts = step(state, 1)
+    s = _snapshot(state, ts)
+    assert (s["t"], s["v"], s["r"], s["avail"], s["status"][0]) == (
+        0.0,
+        1,
+        1.0,
+        [15.0, 0.0],
+        SERVED,
+    )
+    # v1 -> 2: arrival 10 > due 8: late, -1, free at 10 at node 2. Next: v1 at 10.
+    state, ts = step(state, 2)
+    s = _snapshot(state, ts)
+    assert (s["t"], s["v"], s["r"], s["avail"], s["node"]) == (10.0, 1, -1.0, [15.0, 10.0], [1, 2])
+    assert s["status"][1] == LATE
+    # v1 at (0, 10) -> depot: 10 km, free at 20. Next: v0 at 15.
+    state, ts = step(state, 0)
+    s = _snapshot(state, ts)
+    assert (s["t"], s["v"], s["r"], s["avail"], s["node"]) == (15.0, 0, 0.0, [15.0, 20.0], [1, 0])
+    # v0 at (3, 4) -> depot: 5 km, free at 20. Both free at 20 -> v0 (tie to the lower
+    # index). Customer 3 (due 20) does not expire at t = 20: expiry is due < t.
+    state, ts = step(state, 0)
+    s = _snapshot(state, ts)
+    assert (s["t"], s["v"], s["r"], s["status"][2]) == (20.0, 0, 0.0, PENDING)
+    # v0 at the depot -> depot: waits for the next reveal (customer 4 at 30).
+    state, ts = step(state, 0)
+    s = _snapshot(state, ts)
+    assert (s["t"], s["v"], s["r"], s["avail"], s["vdone"]) == (
+        20.0,
+        1,
+        0.0,
+        [30.0, 20.0],
+        [False] * 2,
+    )
+    # v1 likewise; at t=30 customer 4 is revealed and customer 3 (due 20) expires: -1.
+    state, ts = step(state, 0)
+    s = _snapshot(state, ts)
+    assert (s["t"], s["v"], s["r"]) == (30.0, 0, -1.0)
+    assert s["status"] == [SERVED, LATE, EXPIRED, PENDING]
+    assert np.asarray(ts.observation.customer_nodes).tolist() == [4, 0, 0, 0]
+    # v0 -> 4: 4 km, arrival 34, served 34..39: +1; nothing is open any more: the end.
+    state, ts = step(state, 4)
+    s = _snapshot(state, ts)
+    assert (s["r"], s["done"], s["status"]) == (1.0, True, [SERVED, LATE, EXPIRED, SERVED])
+    assert float(state.total_reward) == 0.0  # 2 served - 1 late - 1 expired
+    assert int(state.step_count) == 7
+    # Steps after the end are no-ops with reward 0.
+    before = state
+    state, ts = step(state, 3)
+    assert float(ts.reward) == 0.0 and bool(ts.done)
+    assert not bool(ts.extras["invalid_action"])
+    chex.assert_trees_all_equal(before, state)
+
+
+def test_end_of_episode_penalties_when_every_vehicle_is_done(tiny_env, tiny_instance):
+    """Vehicles that finish at the depot leave the open customers to expire at the end."""
+    state, ts = tiny_env.init(tiny_instance, 1, 4)
+    state, ts = tiny_env.step(state, 0)  # v0 waits for the reveal at 30
+    assert float(state.vehicle_avail[0]) == 30.0
+    state, ts = tiny_env.step(state, 0)  # v1 too; at 30 customers 2 (due 8), 3 (due 20) expire
+    assert (float(state.time), float(ts.reward)) == (30.0, -2.0)
+    state, ts = tiny_env.step(state, 0)  # v0 at the depot, nothing hidden: done
+    assert np.asarray(state.vehicle_done).tolist() == [True, False]
+    assert float(ts.reward) == 0.0 and not bool(ts.done)
+    state, ts = tiny_env.step(state, 0)  # v1 done too: the end; 1 and 4 expire
+    assert bool(ts.done) and float(ts.reward) == -2.0
+    assert np.asarray(state.status).tolist() == [EXPIRED] * 4
+    assert float(state.total_reward) == -4.0
+    assert (float(state.time), int(state.vehicle)) == (30.0, 1)  # kept at the end
+
+
+def test_vehicle_done_when_availability_reaches_horizon(tiny_instance):
+    env = VRPTW(dataclasses.replace(TINY_CONFIG, horizon=12.0))
+    inst = tiny_instance.replace(due=jnp.asarray([12.0, 8.0, 12.0, 12.0]))
+    state, _ = env.init(inst, 1, 4)
+    state, ts = env.step(state, 1)  # v0: served 10..15 >= H = 12: done in this step
+    assert np.asarray(state.vehicle_done).tolist() == [True, False]
+    assert float(ts.reward) == 1.0
+
+
+def test_invalid_action_is_executed_as_depot_and_flagged(tiny_env, tiny_instance):
+    state, ts = tiny_env.init(tiny_instance, 1, 1)  # k2 = 1: only customer 1 observed
+    assert np.asarray(ts.observation.action_mask).tolist() == [True, True, False, False, False]
+    for bad in (2, 3, 4, -1, 5, 99):  # unobserved, hidden, out of range
+        s, t = tiny_env.step(state, bad)
+        d, td = tiny_env.step(state, 0)
+        assert bool(t.extras["invalid_action"])
+        assert float(t.reward) == 0.0  # no penalty
+        chex.assert_trees_all_equal(s, d)
+        chex.assert_trees_all_equal(t.observation, td.observation)
+    s, t = tiny_env.step(state, 1)
+    assert not bool(t.extras["invalid_action"])
+    state, _ = tiny_env.step(state, 1)
+    s, t = tiny_env.step(state, 1)  # already served
+    assert bool(t.extras["invalid_action"])
+
+
+def test_ties_go_to_the_lower_index():
+    config = EnvConfig(num_customers=4, num_vehicles=4, horizon=100.0)
+    env = VRPTW(config)
+    # Customers 1, 2, 4 all 5 km from the depot; 3 is nearer.
+    inst = make_instance(
+        config, depot=[10, 10], customers=[[13, 14], [15, 10], [11, 10], [6, 13]],
+        ready=[0] * 4, due=[100] * 4, service=[10] * 4, reveal=[0] * 4,
+    )  # fmt: skip
+    state, ts = env.init(inst, 3, 4)
+    obs = ts.observation
+    assert np.asarray(obs.customer_nodes).tolist() == [3, 1, 2, 4]
+    assert np.asarray(obs.vehicle_ids).tolist() == [1, 2, 3]  # all at the depot
+    state, ts = env.step(state, 3)  # v0 -> customer 3 (1 km)
+    assert int(state.vehicle) == 1  # v1..v3 free at 0: the lowest index acts
+    # From the depot, vehicle 0 (at customer 3, 1 km) is nearest, then 2 and 3 (0 km)...
+    assert np.asarray(ts.observation.vehicle_ids).tolist() == [2, 3, 0]
+
+
+def test_observation_features_and_views(tiny_env, tiny_instance):
+    state, ts = tiny_env.init(tiny_instance, 1, 2)
+    state, ts = tiny_env.step(state, 1)  # v1 acts at t=0 from the depot; v0 at customer 1
+    obs = ts.observation
+    np.testing.assert_allclose(obs.self_features, [0.0, 0.0, 0.0])
+    np.testing.assert_allclose(obs.depot_features, [0.0, 0.0, 0.0])
+    # Pending: 2 (10 km) and 3 (10 km) -> tie to the lower index; K2 = 4 slots.
+    assert np.asarray(obs.customer_nodes).tolist() == [2, 3, 0, 0]
+    np.testing.assert_allclose(obs.customer_features[0], [0, 10, 10, 0, 8, 3, 1, 1])
+    np.testing.assert_allclose(obs.vehicle_features[0], [3, 4, 5, 15, 0])
+    assert np.asarray(obs.vehicle_ids).tolist() == [0]
+    assert np.asarray(obs.vehicle_mask).tolist() == [True]
+    # The fully observable view of the same state and a narrower one.
+    full = tiny_env.observe(state, 1, 4)
+    chex.assert_trees_all_equal(full, tiny_env.observe_full(state))
+    assert np.asarray(full.customer_nodes).tolist() == [2, 3, 0, 0]
+    narrow = tiny_env.observe(state, 0, 1)
+    assert np.asarray(narrow.customer_nodes).tolist() == [2, 0, 0, 0]
+    assert np.asarray(narrow.vehicle_mask).tolist() == [False]
+    assert np.asarray(narrow.action_mask).tolist() == [True, True, False, False, False]
+
+
+def test_small_buffers_and_full_view():
+    config = EnvConfig(num_customers=12, num_vehicles=4, max_k1=1, max_k2=3)
+    env = VRPTW(config)
+    state, ts = env.reset(jax.random.key(0), 1, 3)
+    chex.assert_shape(ts.observation.customer_features, (3, 8))
+    chex.assert_shape(ts.observation.action_mask, (4,))
+    chex.assert_shape(ts.observation.vehicle_ids, (1,))
+    full = env.observe(state, 3, 12)
+    chex.assert_shape(full.customer_features, (12, 8))
+    chex.assert_shape(full.vehicle_features, (3, 5))
+    chex.assert_trees_all_equal(full, env.observe_full(state))
+    assert (
+        np.asarray(full.customer_nodes[:3]).tolist()
+        == np.asarray(ts.observation.customer_nodes).tolist()
+    )
+    with pytest.raises(ValueError, match="k2"):
+        env.init(env.generate(jax.random.key(1)), 1, 4)  # above the K2 = 3 buffer
+    with pytest.raises(ValueError, match="k2"):
+        env.observe(state, 1, 13)  # above N
+
+
+def test_traced_k_is_clipped(tiny_env, tiny_instance):
+    init = jax.jit(tiny_env.init)
+    state, ts = init(tiny_instance, jnp.int32(7), jnp.int32(0))
+    assert (int(state.k1), int(state.k2)) == (1, 1)
+    state, ts = init(tiny_instance, jnp.int32(-3), jnp.int32(99))
+    assert (int(state.k1), int(state.k2)) == (0, 4)
+
+
+@pytest.mark.parametrize(
+    ("k1", "k2", "match"),
+    [(-1, 2, "k1"), (2, 2, "k1"), (1, 0, "k2"), (1, 5, "k2"), (1.5, 2, "k1"), (1, "2", "k2")],
+)
+def test_init_rejects_k_out_of_range(tiny_env, tiny_instance, k1, k2, match):
+    with pytest.raises(ValueError, match=match):
+        tiny_env.init(tiny_instance, k1, k2)
+
+
+def test_init_rejects_wrong_shapes(tiny_env, tiny_instance):
+    with pytest.raises(ValueError, match="customer_xy"):
+        tiny_env.init(tiny_instance.replace(customer_xy=jnp.zeros((5, 2))), 1, 2)
+    with pytest.raises(ValueError, match="speed"):
+        tiny_env.init(tiny_instance.replace(speed=jnp.ones((2, 4))), 1, 2)
+    batched = jax.tree.map(lambda x: jnp.stack([x, x]), tiny_instance)
+    with pytest.raises(ValueError, match="vmap"):
+        tiny_env.init(batched, 1, 2)
+    with pytest.raises(ValueError, match="k1"):
+        tiny_env.init(tiny_instance, jnp.asarray([1, 1]), 2)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("num_customers", 0),
+        ("num_customers", 2.5),
+        ("num_vehicles", 0),
+        ("horizon", 0.0),
+        ("horizon", float("nan")),
+        ("mean_speed", -1.0),
+        ("speed_std", -0.1),
+        ("min_speed_ratio", 0.0),
+        ("penalty", -1.0),
+        ("price", float("inf")),
+        ("grid_size", 0),
+        ("service_range", (30, 10)),
+        ("window_range", (-1, 5)),
+        ("p_tw_choices", ()),
+        ("p_tw_choices", (0.5, 1.5)),
+        ("dynamic_ratio", 1.5),
+        ("dynamic_ratio", -0.1),
+        ("speed_factors", (1.0,)),
+        ("speed_factors", (1.0,) * 9 + (0.0,)),
+        ("max_k1", 10),
+        ("max_k1", -1),
+        ("max_k2", 0),
+        ("max_k2", 51),
+    ],
+)
+def test_bad_config_names_the_field(field, value):
+    with pytest.raises(ValueError, match=f"EnvConfig.{field}"):
+        EnvConfig(**{field: value})
+
+
+def test_max_steps_bound():
+    assert EnvConfig().max_steps == 2 * 50 + 10
+    assert EnvConfig(dynamic_ratio=0.2).max_steps == 2 * 50 + 10 * 51
+    assert EnvConfig(num_customers=4, num_vehicles=2).max_steps == 10
+
+
+@pytest.mark.parametrize("dynamic_ratio", [0.0, 0.5])
+def test_jit_equals_no_jit(dynamic_ratio):
+    config = EnvConfig(num_customers=10, num_vehicles=3, dynamic_ratio=dynamic_ratio)
+    env = VRPTW(config)
+    inst = env.generate(jax.random.key(3))
+    eager = env.init(inst, 1, 6)
+    jitted = jax.jit(env.init)(inst, 1, 6)
+    step = jax.jit(env.step)
+    rng = np.random.default_rng(0)
+    for _ in range(config.max_steps):
+        chex.assert_trees_all_close(eager, jitted, rtol=1e-6)
+        mask = np.asarray(eager[1].observation.action_mask)
+        slot = rng.choice(np.flatnonzero(mask))
+        node = 0 if slot == 0 else int(eager[1].observation.customer_nodes[slot - 1])
+        eager = env.step(eager[0], node)
+        jitted = step(jitted[0], node)
+    assert bool(eager[0].done)
+
+
+def test_step_and_init_compile_once(tiny_env, tiny_instance):
+    init = jax.jit(chex.assert_max_traces(tiny_env.init, n=1))
+    step = jax.jit(chex.assert_max_traces(tiny_env.step, n=1))
+    state, ts = init(tiny_instance, jnp.int32(1), jnp.int32(2))
+    state, ts = init(tiny_instance, jnp.int32(0), jnp.int32(3))
+    for node in (1, 0, 2, 0, 4, 3, 0):
+        state, ts = step(state, jnp.int32(node))
+    chex.clear_trace_counter()
+    batched = jax.jit(jax.vmap(chex.assert_max_traces(tiny_env.step, n=1)))
+    states = jax.tree.map(lambda x: jnp.stack([x, x]), state)
+    for _ in range(2):
+        batched(states, jnp.asarray([0, 1], jnp.int32))
+
+
+def test_reset_is_deterministic_in_the_key():
+    env = VRPTW(EnvConfig(num_customers=8, num_vehicles=3))
+    a = env.reset(jax.random.key(5), 2, 8)
+    b = env.reset(jax.random.key(5), 2, 8)
+    c = env.reset(jax.random.key(6), 2, 8)
+    chex.assert_trees_all_equal(a, b)
+    assert not np.array_equal(a[0].instance.customer_xy, c[0].instance.customer_xy)
+
+
+def test_batch_of_512_and_finite_observations():
+    env = VRPTW(EnvConfig())
+    keys = jax.random.split(jax.random.key(0), 512)
+    k2 = jnp.arange(512) % 50 + 1
+    state, ts = jax.jit(jax.vmap(env.reset))(keys, jnp.full((512,), 9), k2)
+    chex.assert_shape(ts.observation.customer_features, (512, 50, 8))
+    chex.assert_shape(ts.observation.action_mask, (512, 51))
+    chex.assert_tree_all_finite(ts.observation)
+    np.testing.assert_array_equal(ts.observation.customer_mask.sum(1), k2)

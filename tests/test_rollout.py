@@ -1,0 +1,158 @@
+"""The shared rollout and the heuristic policies."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxvrp import (
+    VRPTW,
+    EnvConfig,
+    batch_reset,
+    heuristic_policies,
+    make_earliest_due_feasible,
+    make_nearest_feasible,
+    random_policy,
+    rollout,
+)
+from jaxvrp.heuristics import slot_to_node
+
+CONFIG = EnvConfig(num_customers=10, num_vehicles=3, dynamic_ratio=0.3)
+ENV = VRPTW(CONFIG)
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return batch_reset(ENV, jax.random.key(0), 8, 2, 6)
+
+
+@pytest.fixture(scope="module")
+def nearest_rollout(batch):
+    policy = make_nearest_feasible(CONFIG)
+    run = jax.jit(lambda k, s, t: rollout(ENV, policy, k, s, t, record_observations=True))
+    return run(jax.random.key(1), *batch)
+
+
+def test_rollout_shapes_and_reward_accounting(batch, nearest_rollout):
+    final, final_ts, traj = nearest_rollout
+    t = CONFIG.max_steps
+    chex.assert_shape([traj.action, traj.reward, traj.done, traj.valid, traj.time], (8, t))
+    chex.assert_shape(traj.observation.customer_features, (8, t, 10, 8))
+    assert bool(final.done.all())
+    np.testing.assert_allclose(
+        traj.reward.sum(1) + batch[0].total_reward, final.total_reward, rtol=1e-6
+    )
+    np.testing.assert_array_equal(traj.valid.sum(1), final.step_count)
+    # Valid decisions form a prefix, and rewards vanish after the end.
+    valid = np.asarray(traj.valid)
+    assert (np.diff(valid.astype(int), axis=1) <= 0).all()
+    assert (np.asarray(traj.reward)[~valid] == 0).all()
+
+
+def test_rollout_matches_a_python_loop_of_steps(batch, nearest_rollout):
+    policy = make_nearest_feasible(CONFIG)
+    step = jax.jit(jax.vmap(ENV.step))
+    act = jax.jit(jax.vmap(lambda s, t: policy(None, s, t, None)[0]))
+    state, ts = batch
+    actions = []
+    for _ in range(CONFIG.max_steps):
+        node = act(state, ts)
+        actions.append(node)
+        state, ts = step(state, node)
+    final, _, traj = nearest_rollout
+    chex.assert_trees_all_equal(final, state)
+    np.testing.assert_array_equal(np.stack(actions, 1), traj.action)
+
+
+def test_extra_steps_after_the_batch_ended_change_nothing(batch, nearest_rollout):
+    policy = make_nearest_feasible(CONFIG)
+    longer = jax.jit(lambda k, s, t: rollout(ENV, policy, k, s, t, num_steps=3 * CONFIG.max_steps))
+    final, final_ts, traj = longer(jax.random.key(1), *batch)
+    chex.assert_trees_all_equal(final, nearest_rollout[0])
+    chex.assert_trees_all_equal(final_ts, nearest_rollout[1])
+    assert not bool(traj.valid[:, CONFIG.max_steps :].any())
+    assert float(jnp.abs(traj.reward[:, CONFIG.max_steps :]).sum()) == 0.0
+
+
+def test_full_observations_are_recorded_on_request(batch):
+    run = jax.jit(
+        lambda k, s, t: rollout(ENV, random_policy, k, s, t, record_full_observations=True)
+    )
+    _, _, traj = run(jax.random.key(2), *batch)
+    chex.assert_shape(traj.full_observation.vehicle_ids, (8, CONFIG.max_steps, 2))
+    assert traj.observation is None
+
+
+def _observation_with(mask, dist, due_rel):
+    state, ts = ENV.reset(jax.random.key(0), 2, 10)
+    obs = ts.observation
+    feats = obs.customer_features.at[:, 2].set(jnp.asarray(dist, jnp.float32))
+    feats = feats.at[:, 4].set(jnp.asarray(due_rel, jnp.float32))
+    mask = jnp.asarray(mask)
+    return state, ts.replace(
+        observation=obs.replace(
+            customer_features=feats,
+            customer_mask=mask,
+            action_mask=jnp.concatenate([jnp.ones((1,), bool), mask]),
+            customer_nodes=jnp.where(mask, jnp.arange(1, 11) * 10 % 11, 0),
+        )
+    )
+
+
+def test_nearest_and_earliest_due_feasible_choices():
+    mask = [True] * 6 + [False] * 4
+    dist = [1, 2, 3, 4, 5, 6, 0, 0, 0, 0]
+    due_rel = [0.5, 50, 40, 100, 3, 60, 0, 0, 0, 0]  # slot 0 unreachable; slot 4 too (5 > 3)
+    state, ts = _observation_with(mask, dist, due_rel)
+    near = make_nearest_feasible(CONFIG)(None, state, ts)[0]
+    edd = make_earliest_due_feasible(CONFIG)(None, state, ts)[0]
+    assert int(near) == int(ts.observation.customer_nodes[1])
+    assert int(edd) == int(ts.observation.customer_nodes[2])
+    # Nothing feasible: the depot.
+    state, ts = _observation_with(mask, dist, [0.0] * 10)
+    assert int(make_nearest_feasible(CONFIG)(None, state, ts)[0]) == 0
+    assert int(make_earliest_due_feasible(CONFIG)(None, state, ts)[0]) == 0
+
+
+def test_random_policy_is_uniform_over_valid_slots():
+    mask = [True, False, True, True, False, False, False, False, False, False]
+    state, ts = _observation_with(mask, [1.0] * 10, [100.0] * 10)
+    keys = jax.random.split(jax.random.key(3), 4000)
+    nodes = jax.vmap(lambda k: random_policy(k, state, ts)[0])(keys)
+    valid = {0} | {int(n) for n in np.asarray(ts.observation.customer_nodes) if n}
+    counts = {n: int((nodes == n).sum()) for n in valid}
+    assert set(np.unique(nodes).tolist()) == valid
+    for c in counts.values():  # 4 valid slots: 1000 each, 4 sigma ~ 110
+        assert abs(c - 1000) < 120
+
+
+def test_slot_to_node():
+    _, ts = ENV.reset(jax.random.key(0), 2, 3)
+    obs = ts.observation
+    assert int(slot_to_node(obs, 0)) == 0
+    assert int(slot_to_node(obs, 2)) == int(obs.customer_nodes[1])
+
+
+def test_heuristics_beat_random_on_a_batch():
+    config = EnvConfig(num_customers=20, num_vehicles=4)
+    env = VRPTW(config)
+    state, ts = batch_reset(env, jax.random.key(7), 128, 3, 20)
+    rewards = {}
+    for name, policy in heuristic_policies(config).items():
+        final, _, traj = jax.jit(lambda k, s, t, p=policy: rollout(env, p, k, s, t))(
+            jax.random.key(8), state, ts
+        )
+        assert not bool(traj.invalid_action.any())
+        rewards[name] = float(final.total_reward.mean())
+    assert rewards["earliest_due_feasible"] > rewards["random"]
+    assert rewards["nearest_feasible"] > rewards["random"]
+
+
+def test_batch_reset_validates_concrete_k():
+    with pytest.raises(ValueError, match="k1"):
+        batch_reset(ENV, jax.random.key(0), 4, 3, 5)
+    with pytest.raises(ValueError, match="k2"):
+        batch_reset(ENV, jax.random.key(0), 4, 1, jnp.asarray([1, 2, 0, 3]))
