@@ -1,0 +1,100 @@
+"""Shared helpers for the benchmarks: machine facts, timing, result files."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent.parent / "results"
+
+# Core setups on a CPU host. Each runs in its own process, since XLA reads these at start.
+SETUPS = {
+    "1-core": {
+        "taskset": "0",
+        "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
+    },
+    "2-threads": {"taskset": None, "XLA_FLAGS": ""},
+    "2-devices": {"taskset": None, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"},
+}
+
+
+def machine_info() -> dict:
+    """CPU model, core count, versions: stated next to every figure."""
+    import jax
+
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cpu_count": os.cpu_count(),
+        "affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
+
+
+def timed(fn, *args, repeats: int = 5):
+    """(first-call seconds, best steady-state seconds, result) with block_until_ready."""
+    import jax
+
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return first, best, out
+
+
+def run_worker(script: str, setup: str, extra_args: list[str]) -> dict:
+    """Runs `script --worker SETUP ...` in a fresh process with that setup's core
+    pinning and XLA flags; returns the JSON it prints on its last line."""
+    spec = SETUPS[setup]
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + spec["XLA_FLAGS"]).strip()
+    cmd = [sys.executable, script, "--worker", setup, *extra_args]
+    if spec["taskset"] is not None:
+        cmd = ["taskset", "-c", spec["taskset"], *cmd]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"worker {setup} failed:\n{proc.stderr[-4000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def write_results(name: str, payload: dict, table: str, out_dir: Path | None = None) -> Path:
+    """Writes `name.json` and `name.md` (the table) and returns the JSON path."""
+    out_dir = RESULTS if out_dir is None else out_dir
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{name}.json"
+    path.write_text(json.dumps(payload, indent=2))
+    (out_dir / f"{name}.md").write_text(table + "\n")
+    return path
+
+
+def markdown_table(headers: list[str], rows: list[list]) -> str:
+    def fmt(x):
+        if isinstance(x, float):
+            return f"{x:,.0f}" if abs(x) >= 100 else f"{x:.3g}"
+        if isinstance(x, int):
+            return f"{x:,}"
+        return str(x)
+
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(fmt(x) for x in row) + " |" for row in rows]
+    return "\n".join(lines)
