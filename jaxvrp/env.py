@@ -9,7 +9,7 @@ import numpy as np
 from jaxvrp.config import EnvConfig
 from jaxvrp.constants import DEPOT, EXPIRED, HIDDEN, LATE, PENDING, SERVED
 from jaxvrp.generator import generate_instance
-from jaxvrp.observation import build_observation, node_positions, rank_of, squared_norm
+from jaxvrp.observation import build_observation, node_positions, squared_norm
 from jaxvrp.types import Instance, Observation, State, TimeStep
 
 
@@ -171,23 +171,33 @@ class VRPTW:
         # Allowed: the depot, or a PENDING customer among the k2 nearest.
         j = jnp.clip(node - 1, 0, n - 1)
         is_customer = (node >= 1) & (node <= n)
-        in_view = rank_of(sq, pending, j) < state.k2
-        allowed = (node == DEPOT) | (is_customer & pending[j] & in_view)
+        # One gather for every per-customer value the action needs (fewer XLA kernels).
+        row = jnp.stack(
+            [inst.ready, inst.due, inst.service, inst.price, sq, pending.astype(jnp.float32)],
+            axis=1,
+        )[j]
+        ready_j, due_j, service_j, price_j, sq_j, pending_j = (row[i] for i in range(6))
+        # Customers nearer than j (its rank) and the next reveal time: one reduce over N.
+        nearer = (sq < sq_j) | ((sq == sq_j) & (jnp.arange(n) < j))
+        num_nearer, next_reveal = _count_and_min(
+            nearer & pending, jnp.where(state.status == HIDDEN, inst.reveal, jnp.inf)
+        )
+        in_view = num_nearer < state.k2
+        allowed = (node == DEPOT) | (is_customer & (pending_j > 0) & in_view)
         to_customer = is_customer & allowed
         node = jnp.where(to_customer, node, DEPOT)
 
-        dist = jnp.sqrt(jnp.where(to_customer, sq[j], squared_norm(inst.depot_xy - pos)))
+        dist = jnp.sqrt(jnp.where(to_customer, sq_j, squared_norm(inst.depot_xy - pos)))
         arrival = t + dist / inst.speed[v, node]
 
-        on_time = arrival <= inst.due[j]
-        served_free = jnp.maximum(arrival, inst.ready[j]) + inst.service[j]
+        on_time = arrival <= due_j
+        served_free = jnp.maximum(arrival, ready_j) + service_j
         customer_avail = jnp.where(on_time, served_free, arrival)
-        customer_reward = jnp.where(on_time, inst.price[j], -cfg.penalty)
+        customer_reward = jnp.where(on_time, price_j, -cfg.penalty)
         outcome = jnp.where(on_time, SERVED, LATE)
 
-        hidden = state.status == HIDDEN
-        any_hidden = jnp.any(hidden)
-        next_reveal = jnp.min(jnp.where(hidden, inst.reveal, jnp.inf))
+        # Reveal times are finite, so "some customer is hidden" is "the next reveal < inf".
+        any_hidden = next_reveal < jnp.inf
         wait = here == DEPOT  # the depot chosen while at the depot
         depot_avail = jnp.where(wait, jnp.where(any_hidden, next_reveal, t), arrival)
         finished = wait & ~any_hidden
@@ -211,21 +221,22 @@ class VRPTW:
         (SPEC section 2, items 1, 2 and 5). Returns the state and the penalties."""
         cfg = self.config
         inst = state.instance
-        active = ~state.vehicle_done
-        any_active = jnp.any(active)
-        avail = jnp.where(active, state.vehicle_avail, jnp.inf)
-        candidate = jnp.argmin(avail).astype(jnp.int32)
+        # A vehicle is done once its availability reaches H, so active ones are finite.
+        first_free, candidate = _min_argmin(
+            jnp.where(state.vehicle_done, jnp.inf, state.vehicle_avail)
+        )
+        any_active = first_free < jnp.inf
         vehicle = jnp.where(any_active, candidate, state.vehicle)
-        time = jnp.where(any_active, jnp.maximum(state.time, jnp.min(avail)), state.time)
+        time = jnp.where(any_active, jnp.maximum(state.time, first_free), state.time)
 
         status = jnp.where((state.status == HIDDEN) & (inst.reveal <= time), PENDING, state.status)
         expired = (status == PENDING) & (inst.due < time)
         status = jnp.where(expired, EXPIRED, status)
         open_ = (status == HIDDEN) | (status == PENDING)
-        done = ~any_active | ~jnp.any(open_)
-        left = open_ & done
-        status = jnp.where(left, EXPIRED, status)
-        penalty = cfg.penalty * jnp.sum(expired | left).astype(jnp.float32)
+        num_open, num_expired = _count2(open_, expired)
+        done = ~any_active | (num_open == 0)
+        status = jnp.where(open_ & done, EXPIRED, status)
+        penalty = cfg.penalty * (num_expired + jnp.where(done, num_open, 0)).astype(jnp.float32)
         state = state.replace(vehicle=vehicle, time=time, status=status, done=done)
         return state, -penalty
 
@@ -262,6 +273,41 @@ class VRPTW:
                     f"instance.{name} must have shape {shape} for N={n}, M={m} "
                     f"(a single instance; vmap init for batches); got {got}"
                 )
+
+
+def _min_argmin(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(min, argmin) of a 1-D float array in one variadic reduce; ties to the lower index."""
+
+    def better(a, b):
+        (xa, ia), (xb, ib) = a, b
+        take_b = (xb < xa) | ((xb == xa) & (ib < ia))
+        return jnp.where(take_b, xb, xa), jnp.where(take_b, ib, ia)
+
+    idx = jnp.arange(x.shape[0], dtype=jnp.int32)
+    init = (jnp.asarray(jnp.inf, x.dtype), jnp.asarray(x.shape[0], jnp.int32))
+    value, index = jax.lax.reduce((x, idx), init, better, (0,))
+    return value, jnp.minimum(index, x.shape[0] - 1)
+
+
+def _count2(a: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Counts of True in two 1-D bool arrays, in one variadic reduce."""
+    zero = jnp.zeros((), jnp.int32)
+    return jax.lax.reduce(
+        (a.astype(jnp.int32), b.astype(jnp.int32)),
+        (zero, zero),
+        lambda p, q: (p[0] + q[0], p[1] + q[1]),
+        (0,),
+    )
+
+
+def _count_and_min(a: jax.Array, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(count of True in `a`, min of `x`) over 1-D arrays, in one variadic reduce."""
+    return jax.lax.reduce(
+        (a.astype(jnp.int32), x),
+        (jnp.zeros((), jnp.int32), jnp.asarray(jnp.inf, x.dtype)),
+        lambda p, q: (p[0] + q[0], jnp.minimum(p[1], q[1])),
+        (0,),
+    )
 
 
 def _is_traced(x) -> bool:

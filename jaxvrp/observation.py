@@ -46,14 +46,6 @@ def nearest_ranks(sq_dist: jax.Array, candidate: jax.Array) -> jax.Array:
     return jnp.where(candidate, rank, c)
 
 
-def rank_of(sq_dist: jax.Array, candidate: jax.Array, i: jax.Array) -> jax.Array:
-    """[] int32: the rank `nearest_ranks` gives candidate `i`, in O(C)."""
-    d_i = sq_dist[i]
-    idx = jnp.arange(sq_dist.shape[0])
-    nearer = (sq_dist < d_i) | ((sq_dist == d_i) & (idx < i))
-    return jnp.sum(nearer & candidate, dtype=jnp.int32)
-
-
 def slot_indices(rank: jax.Array, k: jax.Array, num_slots: int) -> tuple[jax.Array, jax.Array]:
     """([S] int32, [S] bool): the candidate index in each slot and whether the slot is
     filled; slot s holds the candidate of rank s for s < k."""
