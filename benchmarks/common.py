@@ -47,8 +47,12 @@ def machine_info() -> dict:
     }
 
 
-def timed(fn, *args, repeats: int = 5):
-    """(first-call seconds, best steady-state seconds, result) with block_until_ready."""
+def timed(fn, *args, repeats: int = 5, inner: int = 1):
+    """(first-call seconds, best steady-state seconds per call, result).
+
+    Each repeat makes `inner` calls back to back (so dispatch overlaps execution, as in a
+    training loop), then blocks; the best repeat counts, to filter out a noisy host.
+    """
     import jax
 
     t0 = time.perf_counter()
@@ -57,8 +61,10 @@ def timed(fn, *args, repeats: int = 5):
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
-        out = jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
+        for _ in range(inner):
+            out = fn(*args)
+        out = jax.block_until_ready(out)
+        best = min(best, (time.perf_counter() - t0) / inner)
     return first, best, out
 
 

@@ -21,6 +21,7 @@ from common import SETUPS, machine_info, markdown_table, run_worker, timed, writ
 
 SIZES = [(50, 10), (100, 10)]
 PO_K2 = 20
+STEP_CHUNK = 16  # steps per timed scan in the env-step measurement
 
 
 def _views(n: int) -> list[tuple[str, int]]:
@@ -50,29 +51,39 @@ def worker(setup: str, batch: int, repeats: int, sizes) -> dict:
             state, ts = batch_reset(env, jax.random.key(0), batch, m - 1, k2)
             act = jax.jit(jax.vmap(lambda s, t: policy(None, s, t, None)[0]))
             step1 = jax.jit(jax.vmap(env.step))
-            # Snapshots of live batches along greedy episodes (early, middle, late).
-            snapshots = []
-            s, t = state, ts
-            for depth in range(33):
-                node = act(s, t)
-                if depth % 8 == 0:
-                    snapshots.append((s, node))
-                s, t = step1(s, node)
-            live = [int(jnp.sum(~snap[0].done)) for snap in snapshots]
-
-            if shard:
-                step = jax.pmap(jax.vmap(env.step))
-                snapshots = [spread(snap) for snap in snapshots]
-            else:
-                step = step1
             t0 = time.perf_counter()
-            jax.block_until_ready(step(*snapshots[0]))
+            jax.block_until_ready(step1(state, act(state, ts)))
             step_compile = time.perf_counter() - t0
-            elapsed = 0.0
-            for snap in snapshots:
-                _, best, _ = timed(step, *snap, repeats=repeats)
+            # Start batches along greedy episodes (early, middle, late decisions).
+            starts = []
+            s, t = state, ts
+            for depth in range(3 * STEP_CHUNK):
+                if depth % STEP_CHUNK == 0:
+                    starts.append((s, t))
+                s, t = step1(s, act(s, t))
+
+            def steps(s, t):
+                # STEP_CHUNK consecutive steps, each taking the nearest observed customer
+                # (one slot read, so the time is the env's). The final timestep is an
+                # output, so every step's whole observation is computed.
+                def body(carry, _):
+                    s, t = carry
+                    live = ~s.done
+                    s, t = jax.vmap(env.step)(s, t.observation.customer_nodes[:, 0])
+                    return (s, t), jnp.sum(live)
+
+                (s, t), live = jax.lax.scan(body, (s, t), None, length=STEP_CHUNK)
+                return s, t, jnp.sum(live)
+
+            chunk = jax.pmap(steps) if shard else jax.jit(steps)
+            if shard:
+                starts = [spread(snap) for snap in starts]
+            elapsed, live = 0.0, 0
+            for snap in starts:
+                _, best, out = timed(chunk, *snap, repeats=repeats)
                 elapsed += best
-            step_rate = sum(live) / elapsed
+                live += int(jnp.sum(out[2]))
+            step_rate = live / elapsed
 
             def run(key, s, t):
                 final, _, traj = rollout(env, policy, key, s, t)
@@ -96,8 +107,8 @@ def worker(setup: str, batch: int, repeats: int, sizes) -> dict:
                     "K2": k2,
                     "batch": batch,
                     "step_instance_steps_per_s": step_rate,
-                    "step_ms_per_call": 1e3 * elapsed / len(snapshots),
-                    "step_live_fraction": sum(live) / (batch * len(snapshots)),
+                    "step_ms_per_batched_step": 1e3 * elapsed / (len(starts) * STEP_CHUNK),
+                    "step_live_fraction": live / (batch * len(starts) * STEP_CHUNK),
                     "step_compile_s": step_compile,
                     "rollout_instance_steps_per_s": roll_live / best,
                     "rollout_s": best,
@@ -171,12 +182,12 @@ def main() -> None:
     for row in rows:
         row["step_speedup_vs_numpy"] = row["step_instance_steps_per_s"] / ref_rate[(row["N"], row["K2"])]
 
-    headers = ["setup", "N", "view", "step inst-steps/s", "ms/call", "compile s",
+    headers = ["setup", "N", "view", "step inst-steps/s", "ms/step", "compile s",
                "rollout inst-steps/s", "rollout compile s", "x NumPy"]  # fmt: skip
     table = markdown_table(
         headers,
         [
-            [r["setup"], r["N"], r["view"], r["step_instance_steps_per_s"], r["step_ms_per_call"],
+            [r["setup"], r["N"], r["view"], r["step_instance_steps_per_s"], r["step_ms_per_batched_step"],
              r["step_compile_s"], r["rollout_instance_steps_per_s"], r["rollout_compile_s"],
              r["step_speedup_vs_numpy"]]  # fmt: skip
             for r in rows

@@ -46,23 +46,20 @@ def nearest_ranks(sq_dist: jax.Array, candidate: jax.Array) -> jax.Array:
     return jnp.where(candidate, rank, c)
 
 
-def slot_indices(rank: jax.Array, k: jax.Array, num_slots: int) -> tuple[jax.Array, jax.Array]:
-    """([S] int32, [S] bool): the candidate index in each slot and whether the slot is
-    filled; slot s holds the candidate of rank s for s < k."""
+def slot_ids(rank: jax.Array, k: jax.Array, num_slots: int) -> jax.Array:
+    """[S] int32: 1 + the index of the candidate of rank s in slot s (for s < k), 0 where
+    the slot stays empty. One output, so XLA computes it in a single kernel."""
     slots = jnp.arange(num_slots)
-    index = jnp.zeros((num_slots,), jnp.int32)
-    filled = jnp.zeros((num_slots,), bool)
+    ids = jnp.zeros((num_slots,), jnp.int32)
     for j in range(rank.shape[0]):  # unrolled, fused
-        hit = rank[j] == slots
-        index = index + jnp.where(hit, j, 0)
-        filled = filled | hit
-    return index, filled & (slots < k)
+        ids = ids + jnp.where(rank[j] == slots, j + 1, 0)
+    return jnp.where(slots < k, ids, 0)
 
 
-def _take_rows(table: jax.Array, index: jax.Array, filled: jax.Array) -> jax.Array:
-    """[S, F]: rows of `table` [C, F] at `index`, zeros where not filled."""
-    rows = jnp.take(table, index, axis=0, mode="clip")
-    return jnp.where(filled[:, None], rows, 0.0)
+def _take_rows(table: jax.Array, ids: jax.Array) -> jax.Array:
+    """[S, F]: rows of `table` [C, F] for the slot ids of `slot_ids`, zeros where empty."""
+    rows = jnp.take(table, jnp.maximum(ids - 1, 0), axis=0, mode="clip")
+    return jnp.where((ids > 0)[:, None], rows, 0.0)
 
 
 def build_observation(
@@ -79,7 +76,7 @@ def build_observation(
     # Customers: the k2 nearest PENDING ones.
     rel = inst.customer_xy - pos  # [N, 2]
     sq = squared_norm(rel)
-    cust_index, cust_filled = slot_indices(nearest_ranks(sq, state.status == PENDING), k2, max_k2)
+    cust_ids = slot_ids(nearest_ranks(sq, state.status == PENDING), k2, max_k2)  # = node ids
     table = jnp.concatenate(
         [
             rel,
@@ -92,13 +89,13 @@ def build_observation(
         ],
         axis=1,
     )  # [N, 8]
-    customer_features = _take_rows(table, cust_index, cust_filled)
+    customer_features = _take_rows(table, cust_ids)
 
     # Vehicles: the k1 nearest others, done ones included.
     m = state.vehicle_node.shape[0]
     vrel = positions[state.vehicle_node] - pos  # [M, 2]
     vsq = squared_norm(vrel)
-    veh_index, veh_filled = slot_indices(nearest_ranks(vsq, jnp.arange(m) != v), k1, max_k1)
+    veh_ids = slot_ids(nearest_ranks(vsq, jnp.arange(m) != v), k1, max_k1)
     vtable = jnp.concatenate(
         [
             vrel,
@@ -108,18 +105,18 @@ def build_observation(
         ],
         axis=1,
     )  # [M, 5]
-    vehicle_features = _take_rows(vtable, veh_index, veh_filled)
+    vehicle_features = _take_rows(vtable, veh_ids)
 
     depot_rel = inst.depot_xy - pos
     return Observation(
         self_features=jnp.stack([pos[0], pos[1], t]),
         depot_features=jnp.concatenate([depot_rel, jnp.sqrt(squared_norm(depot_rel))[None]]),
         customer_features=customer_features,
-        customer_nodes=jnp.where(cust_filled, cust_index + 1, 0),
-        customer_mask=cust_filled,
-        action_mask=jnp.concatenate([jnp.ones((1,), bool), cust_filled]),
+        customer_nodes=cust_ids,
+        customer_mask=cust_ids > 0,
+        action_mask=jnp.concatenate([jnp.ones((1,), bool), cust_ids > 0]),
         vehicle_features=vehicle_features,
-        vehicle_ids=jnp.where(veh_filled, veh_index, 0),
-        vehicle_mask=veh_filled,
+        vehicle_ids=jnp.maximum(veh_ids - 1, 0),
+        vehicle_mask=veh_ids > 0,
         vehicle=v,
     )
