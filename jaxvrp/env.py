@@ -9,7 +9,7 @@ import numpy as np
 from jaxvrp.config import EnvConfig
 from jaxvrp.constants import DEPOT, EXPIRED, HIDDEN, LATE, PENDING, SERVED
 from jaxvrp.generator import generate_instance
-from jaxvrp.observation import build_observation, node_positions, squared_norm
+from jaxvrp.observation import build_observation, node_position, squared_norm
 from jaxvrp.types import Instance, Observation, State, TimeStep
 
 
@@ -164,7 +164,7 @@ class VRPTW:
         n = cfg.num_customers
         t, v = state.time, state.vehicle
         here = state.vehicle_node[v]
-        pos = node_positions(state)[here]
+        pos = node_position(inst, here)
         sq = squared_norm(inst.customer_xy - pos)  # [N]
         pending = state.status == PENDING
 

@@ -12,13 +12,14 @@ import jax
 import jax.numpy as jnp
 
 from jaxvrp.constants import PENDING
-from jaxvrp.types import Observation, State
+from jaxvrp.types import Instance, Observation, State
 
 
-def node_positions(state: State) -> jax.Array:
-    """[N+1, 2] float32: depot then customers."""
-    inst = state.instance
-    return jnp.concatenate([inst.depot_xy[None], inst.customer_xy], axis=0)
+def node_position(instance: Instance, node: jax.Array) -> jax.Array:
+    """[..., 2] float32: position of node(s) (0 = depot, j = customer j), gathered from
+    the customers directly (no [N+1, 2] concatenation, one XLA kernel fewer)."""
+    xy = jnp.take(instance.customer_xy, jnp.maximum(node - 1, 0), axis=0, mode="clip")
+    return jnp.where((node == 0)[..., None], instance.depot_xy, xy)
 
 
 def squared_norm(xy: jax.Array) -> jax.Array:
@@ -29,7 +30,7 @@ def squared_norm(xy: jax.Array) -> jax.Array:
 
 def acting_position(state: State) -> jax.Array:
     """[2] float32: position of the acting vehicle's node."""
-    return node_positions(state)[state.vehicle_node[state.vehicle]]
+    return node_position(state.instance, state.vehicle_node[state.vehicle])
 
 
 def nearest_ranks(sq_dist: jax.Array, candidate: jax.Array) -> jax.Array:
@@ -70,8 +71,7 @@ def build_observation(
     inst = state.instance
     t = state.time
     v = state.vehicle
-    positions = node_positions(state)
-    pos = positions[state.vehicle_node[v]]  # [2]
+    pos = node_position(inst, state.vehicle_node[v])  # [2]
 
     # Customers: the k2 nearest PENDING ones.
     rel = inst.customer_xy - pos  # [N, 2]
@@ -93,7 +93,7 @@ def build_observation(
 
     # Vehicles: the k1 nearest others, done ones included.
     m = state.vehicle_node.shape[0]
-    vrel = positions[state.vehicle_node] - pos  # [M, 2]
+    vrel = node_position(inst, state.vehicle_node) - pos  # [M, 2]
     vsq = squared_norm(vrel)
     veh_ids = slot_ids(nearest_ranks(vsq, jnp.arange(m) != v), k1, max_k1)
     vtable = jnp.concatenate(
