@@ -238,7 +238,7 @@ class VRPTW:
         status = jnp.where(open_ & done, EXPIRED, status)
         penalty = cfg.penalty * (num_expired + jnp.where(done, num_open, 0)).astype(jnp.float32)
         state = state.replace(vehicle=vehicle, time=time, status=status, done=done)
-        return state, -penalty
+        return state, 0.0 - penalty  # not -penalty: no -0.0 rewards
 
     def _timestep(self, state: State, reward: jax.Array, invalid: jax.Array) -> TimeStep:
         obs = build_observation(state, state.k1, state.k2, self.config.K1, self.config.K2)
