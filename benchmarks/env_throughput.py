@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import SETUPS, machine_info, markdown_table, run_worker, timed, write_results  # noqa: E402
+from common import SETUPS, machine_info, markdown_table, run_worker, timed, write_results
 
 SIZES = [(50, 10), (100, 10)]
 PO_K2 = 20
@@ -28,8 +28,8 @@ def _views(n: int) -> list[tuple[str, int]]:
     return [("PO k2=20", PO_K2), ("FO k2=N", n)]
 
 
-def worker(setup: str, batch: int, repeats: int, sizes) -> dict:
-    """Measures every size and view in this process (its core setup fixed at start)."""
+def measure(setup: str, n: int, m: int, view: str, k2: int, batch: int, repeats: int) -> dict:
+    """One size and view: the env step in short scans of live batches, then a rollout."""
     import jax
     import jax.numpy as jnp
 
@@ -39,85 +39,85 @@ def worker(setup: str, batch: int, repeats: int, sizes) -> dict:
     shard = devices > 1
 
     def spread(tree):  # [B, ...] -> [D, B/D, ...] placed on the devices
-        tree = jax.tree.map(lambda x: x.reshape((devices, -1) + x.shape[1:]), tree)
+        tree = jax.tree.map(lambda x: x.reshape((devices, -1, *x.shape[1:])), tree)
         return jax.pmap(lambda x: x)(tree)
 
-    rows = []
-    for n, m in sizes:
-        for view, k2 in _views(n):
-            config = EnvConfig(num_customers=n, num_vehicles=m, max_k2=k2)
-            env = VRPTW(config)
-            policy = make_earliest_due_feasible(config)
-            state, ts = batch_reset(env, jax.random.key(0), batch, m - 1, k2)
-            act = jax.jit(jax.vmap(lambda s, t: policy(None, s, t, None)[0]))
-            step1 = jax.jit(jax.vmap(env.step))
-            t0 = time.perf_counter()
-            jax.block_until_ready(step1(state, act(state, ts)))
-            step_compile = time.perf_counter() - t0
-            # Start batches along greedy episodes (early, middle, late decisions).
-            starts = []
-            s, t = state, ts
-            for depth in range(3 * STEP_CHUNK):
-                if depth % STEP_CHUNK == 0:
-                    starts.append((s, t))
-                s, t = step1(s, act(s, t))
+    config = EnvConfig(num_customers=n, num_vehicles=m, max_k2=k2)
+    env = VRPTW(config)
+    policy = make_earliest_due_feasible(config)
+    state, ts = batch_reset(env, jax.random.key(0), batch, m - 1, k2)
+    act = jax.jit(jax.vmap(lambda s, t: policy(None, s, t, None)[0]))
+    step1 = jax.jit(jax.vmap(env.step))
+    t0 = time.perf_counter()
+    jax.block_until_ready(step1(state, act(state, ts)))
+    step_compile = time.perf_counter() - t0
+    # Start batches along greedy episodes (early, middle, late decisions).
+    starts = []
+    s, t = state, ts
+    for depth in range(3 * STEP_CHUNK):
+        if depth % STEP_CHUNK == 0:
+            starts.append((s, t))
+        s, t = step1(s, act(s, t))
 
-            def steps(s, t):
-                # STEP_CHUNK consecutive steps, each taking the nearest observed customer
-                # (one slot read, so the time is the env's). The final timestep is an
-                # output, so every step's whole observation is computed.
-                def body(carry, _):
-                    s, t = carry
-                    live = ~s.done
-                    s, t = jax.vmap(env.step)(s, t.observation.customer_nodes[:, 0])
-                    return (s, t), jnp.sum(live)
+    def body(carry, _):
+        s, t = carry
+        live = ~s.done
+        s, t = jax.vmap(env.step)(s, t.observation.customer_nodes[:, 0])
+        return (s, t), jnp.sum(live)
 
-                (s, t), live = jax.lax.scan(body, (s, t), None, length=STEP_CHUNK)
-                return s, t, jnp.sum(live)
+    def steps(s, t):
+        # STEP_CHUNK consecutive steps, each taking the nearest observed customer (one
+        # slot read, so the time is the env's). The final timestep is an output, so every
+        # step's whole observation is computed.
+        (s, t), live = jax.lax.scan(body, (s, t), None, length=STEP_CHUNK)
+        return s, t, jnp.sum(live)
 
-            chunk = jax.pmap(steps) if shard else jax.jit(steps)
-            if shard:
-                starts = [spread(snap) for snap in starts]
-            elapsed, live = 0.0, 0
-            for snap in starts:
-                _, best, out = timed(chunk, *snap, repeats=repeats)
-                elapsed += best
-                live += int(jnp.sum(out[2]))
-            step_rate = live / elapsed
+    chunk = jax.pmap(steps) if shard else jax.jit(steps)
+    if shard:
+        starts = [spread(snap) for snap in starts]
+    elapsed, live = 0.0, 0
+    for snap in starts:
+        _, best, out = timed(chunk, *snap, repeats=repeats)
+        elapsed += best
+        live += int(jnp.sum(out[2]))
 
-            def run(key, s, t):
-                final, _, traj = rollout(env, policy, key, s, t)
-                return final, traj
+    def run(key, s, t):
+        final, _, traj = rollout(env, policy, key, s, t)
+        return final, traj
 
-            if shard:
-                keys = jax.random.split(jax.random.key(1), devices)
-                roll = jax.pmap(run)
-                args = (keys, *spread((state, ts)))
-            else:
-                roll = jax.jit(run)
-                args = (jax.random.key(1), state, ts)
-            first, best, (final, traj) = timed(roll, *args, repeats=max(2, repeats // 2))
-            roll_live = int(jnp.sum(traj.valid))
-            rows.append(
-                {
-                    "setup": setup,
-                    "N": n,
-                    "M": m,
-                    "view": view,
-                    "K2": k2,
-                    "batch": batch,
-                    "step_instance_steps_per_s": step_rate,
-                    "step_ms_per_batched_step": 1e3 * elapsed / (len(starts) * STEP_CHUNK),
-                    "step_live_fraction": live / (batch * len(starts) * STEP_CHUNK),
-                    "step_compile_s": step_compile,
-                    "rollout_instance_steps_per_s": roll_live / best,
-                    "rollout_s": best,
-                    "rollout_compile_s": first - best,
-                    "rollout_live_steps": roll_live,
-                    "rollout_scan_length": config.max_steps,
-                    "rollout_mean_reward": float(jnp.mean(final.total_reward)),
-                }
-            )
+    if shard:
+        roll = jax.pmap(run)
+        args = (jax.random.split(jax.random.key(1), devices), *spread((state, ts)))
+    else:
+        roll = jax.jit(run)
+        args = (jax.random.key(1), state, ts)
+    first, best, (final, traj) = timed(roll, *args, repeats=max(2, repeats // 2))
+    roll_live = int(jnp.sum(traj.valid))
+    return {
+        "setup": setup,
+        "N": n,
+        "M": m,
+        "view": view,
+        "K2": k2,
+        "batch": batch,
+        "step_instance_steps_per_s": live / elapsed,
+        "step_ms_per_batched_step": 1e3 * elapsed / (len(starts) * STEP_CHUNK),
+        "step_live_fraction": live / (batch * len(starts) * STEP_CHUNK),
+        "step_compile_s": step_compile,
+        "rollout_instance_steps_per_s": roll_live / best,
+        "rollout_s": best,
+        "rollout_compile_s": first - best,
+        "rollout_live_steps": roll_live,
+        "rollout_scan_length": config.max_steps,
+        "rollout_mean_reward": float(jnp.mean(final.total_reward)),
+    }
+
+
+def worker(setup: str, batch: int, repeats: int, sizes) -> dict:
+    """Measures every size and view in this process (its core setup fixed at start)."""
+    rows = [
+        measure(setup, n, m, view, k2, batch, repeats) for n, m in sizes for view, k2 in _views(n)
+    ]
     return {"machine": machine_info(), "rows": rows}
 
 
@@ -143,7 +143,8 @@ def reference_baseline(n: int, m: int, k2: int, seconds: float) -> dict:
         while not done:
             f = obs["customer_features"]
             ok = obs["customer_mask"] & (f[:, 2] / config.mean_speed <= f[:, 4])
-            node = int(obs["customer_nodes"][np.argmin(np.where(ok, f[:, 4], np.inf))]) if ok.any() else 0
+            slot = np.argmin(np.where(ok, f[:, 4], np.inf))
+            node = int(obs["customer_nodes"][slot]) if ok.any() else 0
             obs, _, done, _ = ref.step(node)
             steps += 1
         busy += time.perf_counter() - t0
@@ -180,19 +181,21 @@ def main() -> None:
     refs = [reference_baseline(n, m, k2, seconds) for n, m in sizes for _, k2 in _views(n)]
     ref_rate = {(r["N"], r["K2"]): r["steps_per_s"] for r in refs}
     for row in rows:
-        row["step_speedup_vs_numpy"] = row["step_instance_steps_per_s"] / ref_rate[(row["N"], row["K2"])]
+        numpy_rate = ref_rate[(row["N"], row["K2"])]
+        row["step_speedup_vs_numpy"] = row["step_instance_steps_per_s"] / numpy_rate
 
-    headers = ["setup", "N", "view", "step inst-steps/s", "ms/step", "compile s",
-               "rollout inst-steps/s", "rollout compile s", "x NumPy"]  # fmt: skip
-    table = markdown_table(
-        headers,
-        [
-            [r["setup"], r["N"], r["view"], r["step_instance_steps_per_s"], r["step_ms_per_batched_step"],
-             r["step_compile_s"], r["rollout_instance_steps_per_s"], r["rollout_compile_s"],
-             r["step_speedup_vs_numpy"]]  # fmt: skip
-            for r in rows
-        ],
-    )
+    columns = {
+        "setup": "setup",
+        "N": "N",
+        "view": "view",
+        "step_instance_steps_per_s": "step inst-steps/s",
+        "step_ms_per_batched_step": "ms/step",
+        "step_compile_s": "compile s",
+        "rollout_instance_steps_per_s": "rollout inst-steps/s",
+        "rollout_compile_s": "rollout compile s",
+        "step_speedup_vs_numpy": "x NumPy",
+    }
+    table = markdown_table(list(columns.values()), [[r[k] for k in columns] for r in rows])
     ref_table = markdown_table(
         ["NumPy reference (1 instance at a time)", "N", "K2", "steps/s"],
         [["greedy episodes", r["N"], r["K2"], r["steps_per_s"]] for r in refs],

@@ -68,10 +68,11 @@ class VRPTW:
         self._check_instance(instance)
         k1 = _as_k(k1, "k1", 0, cfg.K1, "EnvConfig.max_k1")
         k2 = _as_k(k2, "k2", 1, cfg.K2, "EnvConfig.max_k2")
-        instance = jax.tree.map(jnp.asarray, instance)
+        # Fixed dtypes (floats float32, has_tw bool) whatever the caller built it from.
+        instance = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), instance)
         m, n = cfg.num_vehicles, cfg.num_customers
         state = State(
-            instance=instance.replace(has_tw=instance.has_tw.astype(bool)),
+            instance=instance.replace(has_tw=instance.has_tw != 0),
             time=jnp.zeros((), jnp.float32),
             vehicle=jnp.zeros((), jnp.int32),
             vehicle_node=jnp.zeros((m,), jnp.int32),
@@ -345,4 +346,4 @@ def _buffer(k, explicit: int | None, default: int, full: int, name: str) -> int:
         value = int(np.asarray(k))
     except (TypeError, ValueError):
         return default
-    return min(max(default, value), full) if value <= full else default
+    return max(default, min(value, full))  # a k above `full` then fails `_as_k` with [., full]

@@ -73,11 +73,13 @@ def main() -> None:
         print(f"  {name}: compiled in {compile_s:.1f} s, ran in {seconds * 1e3:.0f} ms", flush=True)
 
     print()
-    print(f"{'policy':<24}{'reward (95% CI)':>20}{'served':>9}{'late':>7}{'expired':>9}"
-          f"{'decisions':>11}{'inst-steps/s':>14}")  # fmt: skip
+    header = ("policy", "reward (95% CI)", "served", "late", "expired", "decisions", "inst-steps/s")
+    print(f"{header[0]:<24}" + "".join(f"{h:>16}" for h in header[1:]))
     for r in rows:
-        print(f"{r['policy']:<24}{r['reward']:>11.2f} ± {r['ci95']:<6.2f}{r['served']:>9.1f}"
-              f"{r['late']:>7.1f}{r['expired']:>9.1f}{r['decisions']:>11.1f}{r['steps_per_s']:>14,.0f}")  # fmt: skip
+        cells = [f"{r['reward']:.2f} ± {r['ci95']:.2f}"]
+        cells += [f"{r[k]:.1f}" for k in ("served", "late", "expired", "decisions")]
+        cells.append(f"{r['steps_per_s']:,.0f}")
+        print(f"{r['policy']:<24}" + "".join(f"{c:>16}" for c in cells))
 
     try:
         from jaxvrp.viewer import save_episode_png, take_instance

@@ -318,3 +318,24 @@ def test_batch_of_512_and_finite_observations():
     chex.assert_shape(ts.observation.action_mask, (512, 51))
     chex.assert_tree_all_finite(ts.observation)
     np.testing.assert_array_equal(ts.observation.customer_mask.sum(1), k2)
+
+
+@pytest.mark.parametrize(("n", "m", "dynamic_ratio"), [(1, 1, 0.0), (3, 1, 1.0), (1, 4, 0.0)])
+def test_smallest_sizes_run_to_the_end(n, m, dynamic_ratio):
+    env = VRPTW(EnvConfig(num_customers=n, num_vehicles=m, dynamic_ratio=dynamic_ratio))
+    state, ts = env.reset(jax.random.key(0), 0, 1)
+    chex.assert_shape(ts.observation.vehicle_ids, (m - 1,))
+    step = jax.jit(env.step)
+    for _ in range(env.max_steps):
+        state, ts = step(state, ts.observation.customer_nodes[0])
+    assert bool(state.done)
+    assert abs(float(state.total_reward)) <= n
+
+
+def test_init_fixes_dtypes(tiny_env, tiny_instance):
+    as_ints = jax.tree.map(lambda x: np.asarray(x).astype(np.int64), tiny_instance)
+    state, _ = tiny_env.init(as_ints, 1, 2)
+    assert state.instance.customer_xy.dtype == jnp.float32
+    assert state.instance.has_tw.dtype == jnp.bool_
+    reference, _ = tiny_env.init(tiny_instance, 1, 2)
+    chex.assert_trees_all_equal(state, reference)
