@@ -1,8 +1,11 @@
-"""Environment throughput: instance-steps per second of `jit(vmap(step))` and of a greedy
+"""Environment throughput: instance-steps per second of the batched step and of a greedy
 `rollout`, on every core setup of this host, against the plain NumPy reference env.
 
-An instance-step is one live decision of one instance: steps taken after an episode has
-ended are not counted, and the whole observation is an output (nothing optimised away).
+The step is timed as `jit` (or `pmap`, for two devices) of a 16-step `lax.scan` of
+`vmap(env.step)`, started from live batches along greedy episodes, so Python dispatch
+and the returned-state copy of a lone call are not counted. An instance-step is one live
+decision of one instance: steps taken after an episode has ended are not counted, and the
+whole observation is an output (nothing optimised away).
 
     python benchmarks/env_throughput.py            # all setups, writes results/env_throughput.*
     python benchmarks/env_throughput.py --quick    # smaller, for a smoke test
@@ -75,9 +78,10 @@ def measure(setup: str, n: int, m: int, view: str, k2: int, batch: int, repeats:
     chunk = jax.pmap(steps) if shard else jax.jit(steps)
     if shard:
         starts = [spread(snap) for snap in starts]
-    elapsed, live = 0.0, 0
+    elapsed, live, chunk_compile = 0.0, 0, None
     for snap in starts:
-        _, best, out = timed(chunk, *snap, repeats=repeats)
+        first, best, out = timed(chunk, *snap, repeats=repeats)
+        chunk_compile = first - best if chunk_compile is None else chunk_compile
         elapsed += best
         live += int(jnp.sum(out[2]))
 
@@ -103,7 +107,8 @@ def measure(setup: str, n: int, m: int, view: str, k2: int, batch: int, repeats:
         "step_instance_steps_per_s": live / elapsed,
         "step_ms_per_batched_step": 1e3 * elapsed / (len(starts) * STEP_CHUNK),
         "step_live_fraction": live / (batch * len(starts) * STEP_CHUNK),
-        "step_compile_s": step_compile,
+        "step_compile_s": step_compile,  # jit(vmap(step)) alone
+        "step_scan_compile_s": chunk_compile,  # the timed 16-step scan
         "rollout_instance_steps_per_s": roll_live / best,
         "rollout_s": best,
         "rollout_compile_s": first - best,
@@ -190,7 +195,7 @@ def main() -> None:
         "view": "view",
         "step_instance_steps_per_s": "step inst-steps/s",
         "step_ms_per_batched_step": "ms/step",
-        "step_compile_s": "compile s",
+        "step_scan_compile_s": "compile s",
         "rollout_instance_steps_per_s": "rollout inst-steps/s",
         "rollout_compile_s": "rollout compile s",
         "step_speedup_vs_numpy": "x NumPy",
@@ -206,8 +211,9 @@ def main() -> None:
         f"({m0['cpu_count']} cores), jax {m0['jax']} on {m0['backend']}.\n"
         "Setups: 1-core = taskset -c 0 and single-threaded XLA; 2-threads = one XLA device "
         "using both cores; 2-devices = --xla_force_host_platform_device_count=2, the batch "
-        "split in two with pmap.\nAn instance-step is one live decision (ended episodes are "
-        "not counted)."
+        "split in two with pmap.\nStep = 16-step lax.scan chunks of vmap(step) from live "
+        "batches; compile s = that chunk's compile. An instance-step is one live decision "
+        "(ended episodes are not counted)."
     )
     text = "\n\n".join([header, table, ref_table])
     payload = {"machines": machines, "rows": rows, "numpy_reference": refs, "batch": args.batch}

@@ -60,8 +60,8 @@ class EnvConfig:
 
     def __post_init__(self) -> None:
         n, m = self.num_customers, self.num_vehicles
-        _check(isinstance(n, int) and n >= 1, "num_customers", "an int >= 1", n)
-        _check(isinstance(m, int) and m >= 1, "num_vehicles", "an int >= 1", m)
+        _check(_int(n) and n >= 1, "num_customers", "an int >= 1", n)
+        _check(_int(m) and m >= 1, "num_vehicles", "an int >= 1", m)
         for name in ("horizon", "mean_speed"):
             v = getattr(self, name)
             _check(_finite(v) and v > 0, name, "a finite number > 0", v)
@@ -71,13 +71,13 @@ class EnvConfig:
         r = self.min_speed_ratio
         _check(_finite(r) and 0 < r <= 1, "min_speed_ratio", "in (0, 1]", r)
         g = self.grid_size
-        _check(isinstance(g, int) and g >= 1, "grid_size", "an int >= 1", g)
+        _check(_int(g) and g >= 1, "grid_size", "an int >= 1", g)
         for name in ("service_range", "window_range"):
             lo_hi = getattr(self, name)
             ok = (
                 isinstance(lo_hi, tuple)
                 and len(lo_hi) == 2
-                and all(isinstance(x, int) for x in lo_hi)
+                and all(_int(x) for x in lo_hi)
                 and 0 <= lo_hi[0] <= lo_hi[1]
             )
             _check(ok, name, "a pair of ints (lo, hi) with 0 <= lo <= hi", lo_hi)
@@ -93,16 +93,14 @@ class EnvConfig:
         k1 = self.max_k1
         if k1 is not None:
             _check(
-                isinstance(k1, int) and 0 <= k1 <= m - 1,
+                _int(k1) and 0 <= k1 <= m - 1,
                 "max_k1",
                 f"None or an int in [0, {m - 1}]",
                 k1,
             )
         k2 = self.max_k2
         if k2 is not None:
-            _check(
-                isinstance(k2, int) and 1 <= k2 <= n, "max_k2", f"None or an int in [1, {n}]", k2
-            )
+            _check(_int(k2) and 1 <= k2 <= n, "max_k2", f"None or an int in [1, {n}]", k2)
 
     @property
     def num_nodes(self) -> int:
@@ -125,8 +123,8 @@ class EnvConfig:
 
         N visits + at most N returns to the depot (each follows a visit) + per vehicle
         at most one wait at the depot per distinct positive reveal time, plus one finish.
-        Without dynamic requests there is no positive reveal time: 2N + M. With them,
-        there are at most N: 2N + M (N + 1).
+        With `dynamic_ratio` 0 there is no positive reveal time (`init` rejects an
+        instance with one): 2N + M. Otherwise there are at most N: 2N + M (N + 1).
         """
         n, m = self.num_customers, self.num_vehicles
         reveals = n if self.dynamic_ratio > 0 else 0
@@ -136,6 +134,10 @@ class EnvConfig:
     def fleet_factors(self) -> tuple[float, ...]:
         """Per-vehicle mean-speed factors f_m (all 1 for a homogeneous fleet)."""
         return self.speed_factors if self.speed_factors is not None else (1.0,) * self.num_vehicles
+
+
+def _int(x: object) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
 
 
 def _finite(x: object) -> bool:

@@ -66,6 +66,12 @@ class VRPTW:
         """
         cfg = self.config
         self._check_instance(instance)
+        reveal = instance.reveal
+        if cfg.dynamic_ratio == 0 and not _is_traced(reveal) and np.any(np.asarray(reveal) > 0):
+            raise ValueError(
+                "instance.reveal has times > 0 (dynamic requests) but EnvConfig.dynamic_ratio "
+                "is 0, whose max_steps bound (2N + M) assumes none: set dynamic_ratio > 0"
+            )
         k1 = _as_k(k1, "k1", 0, cfg.K1, "EnvConfig.max_k1")
         k2 = _as_k(k2, "k2", 1, cfg.K2, "EnvConfig.max_k2")
         # Fixed dtypes (floats float32, has_tw bool) whatever the caller built it from.
@@ -92,7 +98,7 @@ class VRPTW:
     def step(self, state: State, node: jax.Array) -> tuple[State, TimeStep]:
         """Executes `node` for the acting vehicle, then advances to the next decision.
         Deterministic; a no-op (reward 0) once the episode has ended."""
-        node = jnp.asarray(node, jnp.int32)
+        node = self._as_node(node)
         moved, reward, valid = self._execute(state, node)
         moved, advance_reward = self._advance(moved)
         reward = reward + advance_reward
@@ -118,10 +124,10 @@ class VRPTW:
         buffer) raise `ValueError`; traced k are clipped to the buffer.
         """
         cfg = self.config
-        b1 = _buffer(k1, max_k1, cfg.K1, cfg.num_vehicles - 1, "max_k1")
-        b2 = _buffer(k2, max_k2, cfg.K2, cfg.num_customers, "max_k2")
-        k1 = _as_k(k1, "k1", 0, b1, "max_k1")
-        k2 = _as_k(k2, "k2", 1, b2, "max_k2")
+        b1 = _buffer(k1, max_k1, cfg.K1, 0, cfg.num_vehicles - 1, "max_k1")
+        b2 = _buffer(k2, max_k2, cfg.K2, 1, cfg.num_customers, "max_k2")
+        k1 = _as_k(k1, "k1", 0, b1, "max_k1 (or M-1 for a concrete k1)")
+        k2 = _as_k(k2, "k2", 1, b2, "max_k2 (or N for a concrete k2)")
         return build_observation(state, k1, k2, b1, b2)
 
     def observe_full(self, state: State) -> Observation:
@@ -252,6 +258,21 @@ class VRPTW:
 
     # ------------------------------------------------------------------ validation
 
+    def _as_node(self, node) -> jax.Array:
+        """node as an int32 scalar. Integers outside 0..N stay outside it (clipped to -1 or
+        N+1, never wrapped into range), so `step` runs them as the depot and flags them."""
+        if np.ndim(node) != 0:
+            raise ValueError(f"node must be a scalar integer; got shape {np.shape(node)}")
+        n = self.config.num_customers
+        if _is_traced(node):
+            if not jnp.issubdtype(node.dtype, jnp.integer):
+                raise ValueError(f"node must be an integer in 0..{n}; got dtype {node.dtype}")
+            return jnp.clip(node, -1, n + 1).astype(jnp.int32)
+        value = np.asarray(node)
+        if not np.issubdtype(value.dtype, np.integer):
+            raise ValueError(f"node must be an integer in 0..{n}; got {node!r}")
+        return jnp.asarray(int(np.clip(int(value), -1, n + 1)), jnp.int32)
+
     def _check_instance(self, instance: Instance) -> None:
         n, m = self.config.num_customers, self.config.num_vehicles
         expected = {
@@ -334,11 +355,11 @@ def _as_k(k, name: str, lo: int, hi: int, buffer_name: str) -> jax.Array:
     return jnp.asarray(int(value), jnp.int32)
 
 
-def _buffer(k, explicit: int | None, default: int, full: int, name: str) -> int:
+def _buffer(k, explicit: int | None, default: int, lo: int, full: int, name: str) -> int:
     """Static buffer size for `observe`: explicit, else the config's, grown to a concrete k."""
     if explicit is not None:
-        if not isinstance(explicit, int) or not 0 <= explicit <= full:
-            raise ValueError(f"{name} must be an int in [0, {full}]; got {explicit!r}")
+        if not isinstance(explicit, int) or not lo <= explicit <= full:
+            raise ValueError(f"{name} must be an int in [{lo}, {full}]; got {explicit!r}")
         return explicit
     if _is_traced(k) or np.ndim(k) != 0:
         return default

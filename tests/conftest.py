@@ -7,7 +7,7 @@ import pytest
 
 from jaxvrp import VRPTW, EnvConfig, Instance
 
-TINY_CONFIG = EnvConfig(num_customers=4, num_vehicles=2, horizon=100.0)
+TINY_CONFIG = EnvConfig(num_customers=4, num_vehicles=2, horizon=100.0, dynamic_ratio=0.5)
 
 
 def make_instance(config, depot, customers, ready, due, service, reveal, has_tw=None, speed=1.0):

@@ -197,6 +197,8 @@ def test_small_buffers_and_full_view():
         env.init(env.generate(jax.random.key(1)), 1, 4)  # above the K2 = 3 buffer
     with pytest.raises(ValueError, match="k2"):
         env.observe(state, 1, 13)  # above N
+    with pytest.raises(ValueError, match="max_k2"):
+        env.observe(state, 1, 1, max_k2=0)  # no slot for k2 >= 1
 
 
 def test_traced_k_is_clipped(tiny_env, tiny_instance):
@@ -233,6 +235,7 @@ def test_init_rejects_wrong_shapes(tiny_env, tiny_instance):
     [
         ("num_customers", 0),
         ("num_customers", 2.5),
+        ("num_customers", True),
         ("num_vehicles", 0),
         ("horizon", 0.0),
         ("horizon", float("nan")),
@@ -254,6 +257,7 @@ def test_init_rejects_wrong_shapes(tiny_env, tiny_instance):
         ("max_k1", -1),
         ("max_k2", 0),
         ("max_k2", 51),
+        ("max_k2", True),
     ],
 )
 def test_bad_config_names_the_field(field, value):
@@ -339,3 +343,115 @@ def test_init_fixes_dtypes(tiny_env, tiny_instance):
     assert state.instance.has_tw.dtype == jnp.bool_
     reference, _ = tiny_env.init(tiny_instance, 1, 2)
     chex.assert_trees_all_equal(state, reference)
+
+
+def test_prices_and_penalty_other_than_one(tiny_instance):
+    env = VRPTW(dataclasses.replace(TINY_CONFIG, penalty=2.5))
+    inst = tiny_instance.replace(price=jnp.asarray([2.0, 1.0, 1.0, 3.0]))
+    state, _ = env.init(inst, 1, 4)
+    rewards = []
+    for node in (1, 2, 0, 0, 0, 0, 4):  # the hand-worked episode above
+        state, ts = env.step(state, node)
+        rewards.append(float(ts.reward))
+    assert rewards == [2.0, -2.5, 0.0, 0.0, 0.0, -2.5, 3.0]
+    assert bool(state.done) and float(state.total_reward) == 2.0 + 3.0 - 2 * 2.5
+
+
+def test_total_reward_includes_the_reward_of_init(tiny_env, tiny_instance):
+    inst = tiny_instance.replace(due=jnp.asarray([50.0, -1.0, 20.0, 100.0]))  # 2 is overdue
+    state, ts = tiny_env.init(inst, 1, 4)
+    assert float(ts.reward) == -1.0 and float(state.total_reward) == -1.0
+    assert int(state.status[1]) == EXPIRED
+
+
+def test_exact_boundaries_arrival_at_due_reveal_at_now_free_at_horizon():
+    config = EnvConfig(num_customers=2, num_vehicles=2, horizon=10.0, dynamic_ratio=0.5)
+    env = VRPTW(config)
+    inst = make_instance(
+        config, depot=[0, 0], customers=[[3, 4], [0, 1]], ready=[0, 0], due=[5, 10],
+        service=[5, 4], reveal=[0, 5], has_tw=[True, False],
+    )  # fmt: skip
+    state, _ = env.init(inst, 1, 2)
+    state, ts = env.step(state, 1)  # arrival 5 == due 5: served; free at 10 == H: done
+    assert int(state.status[0]) == SERVED and float(ts.reward) == 1.0
+    assert np.asarray(state.vehicle_done).tolist() == [True, False]
+    state, ts = env.step(state, 0)  # v1 waits for the reveal at 5; revealed at t == 5
+    assert float(state.time) == 5.0 and int(state.status[1]) == PENDING
+    state, ts = env.step(state, 2)  # 1 km, served 6..10: done, nothing open: the end
+    assert bool(ts.done) and float(state.total_reward) == 2.0
+
+
+def test_unobserved_changes_leave_the_observation_unchanged():
+    """Nothing outside the k-nearest view reaches the observation (SPEC section 3)."""
+    config = EnvConfig(num_customers=12, num_vehicles=5, dynamic_ratio=0.5)
+    env = VRPTW(config)
+    state, ts = env.reset(jax.random.key(4), 2, 4)
+    state, ts = env.step(state, ts.observation.customer_nodes[0])
+    obs = ts.observation
+    seen = set(np.asarray(obs.customer_nodes[obs.customer_mask]) - 1)
+    unseen = [j for j in range(12) if j not in seen]
+    inst = state.instance
+    far = jnp.asarray([1000.0, 1000.0])
+    moved = inst.replace(
+        customer_xy=inst.customer_xy.at[jnp.asarray(unseen)].set(far),
+        ready=inst.ready.at[jnp.asarray(unseen)].add(7.0),
+        due=inst.due.at[jnp.asarray(unseen)].add(9.0),
+        service=inst.service.at[jnp.asarray(unseen)].add(3.0),
+    )
+    chex.assert_trees_all_equal(env.observe(state.replace(instance=moved), 2, 4), obs)
+    # Vehicles beyond the k1 nearest: their availability and done flag are not seen.
+    seen_v = set(np.asarray(obs.vehicle_ids[obs.vehicle_mask]))
+    hidden_v = [m for m in range(5) if m not in seen_v and m != int(state.vehicle)]
+    assert hidden_v
+    other = state.replace(
+        vehicle_avail=state.vehicle_avail.at[jnp.asarray(hidden_v)].add(50.0),
+        vehicle_done=state.vehicle_done.at[jnp.asarray(hidden_v)].set(True),
+    )
+    chex.assert_trees_all_equal(env.observe(other, 2, 4), obs)
+    # ... while a change to an observed customer shows.
+    j = int(obs.customer_nodes[0]) - 1
+    changed = state.replace(instance=inst.replace(due=inst.due.at[j].add(1.0)))
+    assert not np.array_equal(env.observe(changed, 2, 4).customer_features, obs.customer_features)
+
+
+def test_observe_clips_traced_k(tiny_env, tiny_instance):
+    state, _ = tiny_env.init(tiny_instance, 1, 4)
+    observe = jax.jit(tiny_env.observe)
+    clipped = observe(state, jnp.int32(5), jnp.int32(-2))
+    chex.assert_trees_all_equal(clipped, tiny_env.observe(state, 1, 1))
+
+
+def test_dtypes_of_state_timestep_and_observation(tiny_env, tiny_instance):
+    state, ts = tiny_env.step(*tiny_env.init(tiny_instance, 1, 4)[:1], 1)
+    floats = (state.time, state.vehicle_avail, state.total_reward, ts.reward)
+    ints = (state.vehicle, state.vehicle_node, state.status, state.step_count, state.k1)
+    bools = (state.vehicle_done, state.done, ts.done, ts.extras["invalid_action"])
+    obs = ts.observation
+    assert all(x.dtype == jnp.float32 for x in (*floats, obs.customer_features))
+    assert all(x.dtype == jnp.int32 for x in (*ints, obs.customer_nodes, obs.vehicle_ids))
+    assert all(x.dtype == jnp.bool_ for x in (*bools, obs.action_mask, obs.vehicle_mask))
+
+
+@pytest.mark.parametrize("node", [2**32 + 1, -(2**32) + 1, 2**31, np.int64(2**32 + 1), -5])
+def test_huge_or_negative_nodes_run_as_the_depot(tiny_env, tiny_instance, node):
+    state, _ = tiny_env.init(tiny_instance, 1, 4)
+    s, t = tiny_env.step(state, node)
+    d, _ = tiny_env.step(state, 0)
+    assert bool(t.extras["invalid_action"])
+    chex.assert_trees_all_equal(s, d)
+
+
+@pytest.mark.parametrize("node", [1.5, np.float32(2.0), True, jnp.asarray([1, 2])])
+def test_step_rejects_non_integer_nodes(tiny_env, tiny_instance, node):
+    state, _ = tiny_env.init(tiny_instance, 1, 4)
+    with pytest.raises(ValueError, match="node"):
+        tiny_env.step(state, node)
+    with pytest.raises(ValueError, match="node"):
+        jax.jit(tiny_env.step)(state, jnp.asarray(node, jnp.float32))
+
+
+def test_static_config_rejects_instances_with_reveals(tiny_instance):
+    env = VRPTW(dataclasses.replace(TINY_CONFIG, dynamic_ratio=0.0))
+    with pytest.raises(ValueError, match="dynamic_ratio"):
+        env.init(tiny_instance, 1, 4)
+    env.init(tiny_instance.replace(reveal=jnp.zeros(4)), 1, 4)

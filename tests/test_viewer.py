@@ -27,7 +27,7 @@ from jaxvrp.viewer import (
 #   c2 (node 2) at (6, 8): no window [0, 100], service 7, revealed at t = 25
 #                                                           dist depot-c2 = 10
 #   c3 (node 3) at (8, 6): window [0, 8], service 4        dist depot-c3 = 10
-TINY_CONFIG = EnvConfig(num_customers=3, num_vehicles=2, horizon=100.0)
+TINY_CONFIG = EnvConfig(num_customers=3, num_vehicles=2, horizon=100.0, dynamic_ratio=0.5)
 TINY_ACTIONS = (1, 3, 0, 2, 0, 0, 0, 2)
 
 
