@@ -28,11 +28,6 @@ def squared_norm(xy: jax.Array) -> jax.Array:
     return xy[..., 0] * xy[..., 0] + xy[..., 1] * xy[..., 1]
 
 
-def acting_position(state: State) -> jax.Array:
-    """[2] float32: position of the acting vehicle's node."""
-    return node_position(state.instance, state.vehicle_node[state.vehicle])
-
-
 def nearest_ranks(sq_dist: jax.Array, candidate: jax.Array) -> jax.Array:
     """[C] int32: rank of each candidate by (squared distance, index), counting only
     candidates; non-candidates get rank C."""
