@@ -139,21 +139,11 @@ class VRPTW:
         k2 in [1, K2]; traced values are not checked (`init` clips them)."""
         cfg = self.config
         for k, name, lo, hi, buf in (
-            (k1, "k1", 0, cfg.K1, "max_k1"),
-            (k2, "k2", 1, cfg.K2, "max_k2"),
+            (k1, "k1", 0, cfg.K1, "EnvConfig.max_k1"),
+            (k2, "k2", 1, cfg.K2, "EnvConfig.max_k2"),
         ):
-            if _is_traced(k):
-                continue
-            value = np.asarray(k)
-            if not np.issubdtype(value.dtype, np.integer):
-                raise ValueError(
-                    f"{name} must be integers in [{lo}, {hi}]; got dtype {value.dtype}"
-                )
-            if value.size and (value.min() < lo or value.max() > hi):
-                raise ValueError(
-                    f"{name} must be in [{lo}, {hi}] (the buffer size is set by "
-                    f"EnvConfig.{buf}); got values in [{value.min()}, {value.max()}]"
-                )
+            if not _is_traced(k):
+                _check_concrete_k(k, name, lo, hi, buf)
 
     @property
     def max_steps(self) -> int:
@@ -336,6 +326,20 @@ def _is_traced(x) -> bool:
     return isinstance(x, jax.core.Tracer)
 
 
+def _check_concrete_k(k, name: str, lo: int, hi: int, buffer_name: str) -> np.ndarray:
+    """Raises `ValueError` unless concrete k (a scalar or an array) are integers in
+    [lo, hi]; returns them as a NumPy array."""
+    value = np.asarray(k)
+    if not np.issubdtype(value.dtype, np.integer):
+        raise ValueError(f"{name} must be an integer in [{lo}, {hi}]; got {k!r}")
+    if value.size and (value.min() < lo or value.max() > hi):
+        raise ValueError(
+            f"{name} must be in [{lo}, {hi}] (the buffer size is set by {buffer_name}); "
+            f"got {value.min()}" + ("" if value.ndim == 0 else f" .. {value.max()}")
+        )
+    return value
+
+
 def _as_k(k, name: str, lo: int, hi: int, buffer_name: str) -> jax.Array:
     """k as an int32 scalar: validated if concrete, clipped if traced."""
     if np.ndim(k) != 0:
@@ -344,15 +348,7 @@ def _as_k(k, name: str, lo: int, hi: int, buffer_name: str) -> jax.Array:
         if not jnp.issubdtype(k.dtype, jnp.integer):
             raise ValueError(f"{name} must be an integer; got dtype {k.dtype}")
         return jnp.clip(k, lo, hi).astype(jnp.int32)
-    value = np.asarray(k)
-    if not np.issubdtype(value.dtype, np.integer):
-        raise ValueError(f"{name} must be an integer in [{lo}, {hi}]; got {k!r}")
-    if not lo <= int(value) <= hi:
-        raise ValueError(
-            f"{name} must be in [{lo}, {hi}] (the buffer size is set by {buffer_name}); "
-            f"got {int(value)}"
-        )
-    return jnp.asarray(int(value), jnp.int32)
+    return jnp.asarray(int(_check_concrete_k(k, name, lo, hi, buffer_name)), jnp.int32)
 
 
 def _buffer(k, explicit: int | None, default: int, lo: int, full: int, name: str) -> int:
