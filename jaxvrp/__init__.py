@@ -1,6 +1,6 @@
 """jaxvrp: multi-vehicle routing with time windows under restricted observability, in JAX."""
 
-from jaxvrp.config import EnvConfig
+from jaxvrp.config import EnvConfig, ModelConfig
 from jaxvrp.constants import DEPOT, EXPIRED, HIDDEN, LATE, PENDING, SERVED, STATUS_NAMES
 from jaxvrp.env import VRPTW
 from jaxvrp.heuristics import (
@@ -8,6 +8,13 @@ from jaxvrp.heuristics import (
     make_earliest_due_feasible,
     make_nearest_feasible,
     random_policy,
+)
+from jaxvrp.policy import (
+    ModelPolicy,
+    PolicyModel,
+    make_greedy_policy,
+    make_policy,
+    make_sampling_policy,
 )
 from jaxvrp.rollout import Policy, Trajectory, batch_reset, rollout
 from jaxvrp.types import Instance, Observation, State, TimeStep
@@ -25,15 +32,21 @@ __all__ = [
     "VRPTW",
     "EnvConfig",
     "Instance",
+    "ModelConfig",
+    "ModelPolicy",
     "Observation",
     "Policy",
+    "PolicyModel",
     "State",
     "TimeStep",
     "Trajectory",
     "batch_reset",
     "heuristic_policies",
     "make_earliest_due_feasible",
+    "make_greedy_policy",
     "make_nearest_feasible",
+    "make_policy",
+    "make_sampling_policy",
     "random_policy",
     "rollout",
 ]

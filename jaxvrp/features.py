@@ -1,0 +1,130 @@
+"""Network inputs: observation features scaled to O(1), split the way each variant uses them.
+
+Every input is read from the acting vehicle's observation (SPEC section 3), so nothing
+unobserved can reach a policy through here. Lengths are divided by `grid_size`, times by
+`horizon`, prices by `price` (when positive). Two derived customer features help a
+linear read-out see time-window feasibility: the slack `due - t - dist / V` and the
+wait `max(ready - t - dist / V, 0)`, with V the mean speed.
+
+For the `fast` variant a customer's features are split into a static part, fixed for
+the whole episode and independent of the acting vehicle (service, window flag, price,
+position relative to the depot), and a dynamic part relative to the acting vehicle and
+to now. The static part can then be embedded once per episode from the instance
+(`static_from_instance`) and gives the same numbers as when it is rebuilt from an
+observation (`static_from_observation`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxvrp.config import EnvConfig
+from jaxvrp.observation import squared_norm
+from jaxvrp.types import Instance, Observation
+
+NUM_SELF = 6  # (x, y, t) of the vehicle, (dx, dy, dist) of the depot
+NUM_DEPOT = 3
+NUM_VEHICLE = 5
+NUM_STATIC = 6  # service, has_tw, price, (dx, dy, dist) from the depot
+NUM_DYNAMIC = 7  # dx, dy, dist, ready - t, due - t, slack, wait
+NUM_CUSTOMER = NUM_STATIC + NUM_DYNAMIC
+
+
+class Scales(NamedTuple):
+    """Static divisors of the features (Python floats, from `EnvConfig`)."""
+
+    length: float  # km
+    time: float  # minutes
+    price: float
+    speed: float  # km/min
+
+    @classmethod
+    def of(cls, config: EnvConfig) -> Scales:
+        price = config.price if config.price > 0 else 1.0
+        return cls(float(config.grid_size), float(config.horizon), price, config.mean_speed)
+
+
+def self_inputs(obs: Observation, s: Scales) -> jax.Array:
+    """[6]: the acting vehicle's (x, y, t) and the depot's (dx, dy, dist)."""
+    x, y, t = obs.self_features[0], obs.self_features[1], obs.self_features[2]
+    d = obs.depot_features
+    return jnp.stack([x / s.length, y / s.length, t / s.time, *(d / s.length)])
+
+
+def depot_inputs(obs: Observation, s: Scales) -> jax.Array:
+    """[3]: the depot's (dx, dy, dist) from the acting vehicle."""
+    return obs.depot_features / s.length
+
+
+def vehicle_inputs(obs: Observation, s: Scales) -> jax.Array:
+    """[K1, 5]: observed vehicles' (dx, dy, dist, avail - t, done), scaled."""
+    f = obs.vehicle_features
+    scale = jnp.array([s.length, s.length, s.length, s.time, 1.0], f.dtype)
+    return f / scale
+
+
+def _dynamic(dx, dy, dist, ready_rel, due_rel, s: Scales) -> jax.Array:
+    travel = dist / s.speed
+    slack = due_rel - travel
+    wait = jnp.maximum(ready_rel - travel, 0.0)
+    cols = [dx / s.length, dy / s.length, dist / s.length]
+    cols += [ready_rel / s.time, due_rel / s.time, slack / s.time, wait / s.time]
+    return jnp.stack(cols)  # feature-major [7, C]: the layout the attention reads
+
+
+def _static(service, has_tw, price, rx, ry, s: Scales) -> jax.Array:
+    rdist = jnp.sqrt(rx * rx + ry * ry)
+    cols = [service / s.time, has_tw, price / s.price]
+    cols += [rx / s.length, ry / s.length, rdist / s.length]
+    return jnp.stack(cols, axis=-1)
+
+
+def static_from_observation(obs: Observation, s: Scales) -> jax.Array:
+    """[K2, 6]: the static part of each observed customer slot, rebuilt from the slot's
+    relative features (position relative to the depot = (dx, dy) - depot (dx, dy))."""
+    f = obs.customer_features
+    rx = f[:, 0] - obs.depot_features[0]
+    ry = f[:, 1] - obs.depot_features[1]
+    return _static(f[:, 5], f[:, 6], f[:, 7], rx, ry, s)
+
+
+def dynamic_from_observation(obs: Observation, s: Scales) -> jax.Array:
+    """[7, K2] (feature-major): the dynamic part of each observed customer slot."""
+    f = obs.customer_features
+    return _dynamic(f[:, 0], f[:, 1], f[:, 2], f[:, 3], f[:, 4], s)
+
+
+def customer_inputs(obs: Observation, s: Scales) -> jax.Array:
+    """[K2, 13]: static and dynamic parts of each customer slot side by side."""
+    dyn = dynamic_from_observation(obs, s).T
+    return jnp.concatenate([static_from_observation(obs, s), dyn], axis=1)
+
+
+def static_from_instance(instance: Instance, s: Scales) -> jax.Array:
+    """[N, 6]: the static part of every customer, in node order (node j at row j-1)."""
+    rel = instance.customer_xy - instance.depot_xy
+    has_tw = instance.has_tw.astype(jnp.float32)
+    return _static(instance.service, has_tw, instance.price, rel[:, 0], rel[:, 1], s)
+
+
+def dynamic_in_node_order(
+    customer_xy: jax.Array, ready: jax.Array, due: jax.Array, obs: Observation, s: Scales
+) -> jax.Array:
+    """[7, N] (feature-major): the dynamic part of every customer in node order (from the instance's
+    `customer_xy [N, 2]`, `ready [N]`, `due [N]`), relative to the acting vehicle's
+    position and time in `obs.self_features`. Rows of customers the observation does not
+    hold must be masked by the caller."""
+    t = obs.self_features[2]
+    rel = customer_xy - obs.self_features[:2]
+    dist = jnp.sqrt(squared_norm(rel))
+    return _dynamic(rel[:, 0], rel[:, 1], dist, ready - t, due - t, s)
+
+
+def node_mask(obs: Observation, num_customers: int) -> jax.Array:
+    """[N] bool: customer node j (row j-1) is in one of the observation's filled slots."""
+    nodes = jnp.arange(1, num_customers + 1)
+    hit = (obs.customer_nodes[:, None] == nodes[None, :]) & obs.customer_mask[:, None]
+    return jnp.any(hit, axis=0)

@@ -1,0 +1,245 @@
+"""The learned policy as plain functions: parameters in, logits and value out.
+
+`make_policy(model_config, env_config, key) -> (params, apply)` is the contract of SPEC
+section 7: `apply(params, observation) -> (logits [1+K2], value [])` is a pure function of
+ONE observation (vmap it for batches); callers need no Flax. `PolicyModel` exposes the
+rest: the per-episode cache of the `fast` variant and rollout policies that sample or
+decode greedily.
+
+One architecture, three roles (SPEC section 4):
+- PO policy: `apply(params, timestep.observation)` (the acting vehicle's k-NN view);
+- FO expert: `apply(expert_params, env.observe_full(state))`, its own parameter set;
+- centralized critic: the value of `apply(params, env.observe_full(state))`. With
+  `ModelConfig.share_value` (default, the paper's shared loss) it is the same trunk as
+  the policy; otherwise a critic trunk of its own inside `params`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from jaxvrp.config import EnvConfig, ModelConfig
+from jaxvrp.env import VRPTW
+from jaxvrp.features import Scales
+from jaxvrp.networks import EpisodeCache, PolicyNetwork
+from jaxvrp.types import Instance, Observation, State, TimeStep
+
+Params = Any  # a plain nested dict of float32 arrays
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyModel:
+    """A policy / critic network for one `EnvConfig`, as pure functions of `params`."""
+
+    model_config: ModelConfig  # resolved: variant "fast" or "transformer"
+    env_config: EnvConfig
+
+    @classmethod
+    def create(cls, model_config: ModelConfig, env_config: EnvConfig) -> PolicyModel:
+        return cls(model_config.resolved(), env_config)
+
+    @property
+    def network(self) -> PolicyNetwork:
+        return self._network(matmul=False)
+
+    def _network(self, matmul: bool) -> PolicyNetwork:
+        cfg = self.env_config
+        return PolicyNetwork(self.model_config, Scales.of(cfg), cfg.num_customers, matmul)
+
+    def init(self, key: jax.Array) -> Params:
+        """Fresh parameters (a plain pytree). Consumes `key`."""
+        env = VRPTW(self.env_config)
+        key, sub = jax.random.split(key)
+        _, timestep = env.reset(sub, self.env_config.K1, self.env_config.K2)
+        variables = self.network.init(key, timestep.observation)
+        return jax.tree.map(jnp.asarray, dict(variables["params"]))
+
+    def apply(self, params: Params, observation: Observation) -> tuple[jax.Array, jax.Array]:
+        """(logits [1+K2] with `finfo.min` on masked slots, value []) of one observation."""
+        return self.network.apply({"params": params}, observation)
+
+    def init_cache(self, params: Params, instance: Instance) -> EpisodeCache | None:
+        """What can be computed once per episode for one instance (`fast`: each
+        customer's keys and values from its own static data; `transformer`: None)."""
+        return self.network.apply({"params": params}, instance, method=PolicyNetwork.encode)
+
+    def apply_cached(
+        self, params: Params, cache: EpisodeCache | None, observation: Observation
+    ) -> tuple[jax.Array, jax.Array]:
+        """`apply` with the per-episode cache: the same function of `observation` (equal
+        up to float rounding); customers outside the observation are masked out."""
+        return self.network.apply(
+            {"params": params}, cache, observation, method=PolicyNetwork.decode
+        )
+
+    def apply_episode(
+        self, params: Params, instance: Instance, observations: Observation
+    ) -> tuple[jax.Array, jax.Array]:
+        """(logits [T, 1+K2], values [T]) of T observations [T, ...] of one episode on
+        `instance`: the cache once, then every decision. The same function as `apply`
+        per observation, with kernels that turn the T decisions into matrix products
+        (for the training pass and its gradients)."""
+        net = self._network(matmul=True)
+        variables = {"params": params}
+        cache = net.apply(variables, instance, method=PolicyNetwork.encode)
+
+        def one(obs):
+            return net.apply(variables, cache, obs, method=PolicyNetwork.decode)
+
+        return jax.vmap(one)(observations)
+
+    def apply_batch(
+        self,
+        params: Params,
+        instances: Instance,
+        observations: Observation,
+        valid: jax.Array | None = None,
+        chunk: int = 16,
+    ) -> tuple[jax.Array, jax.Array]:
+        """(logits [B, T, 1+K2], values [B, T]) of a batch of recorded episodes:
+        `instances` [B], `observations` [B, T, ...] (e.g. `Trajectory.observation`).
+
+        The per-episode cache is built once per instance; the decisions then go through
+        in time chunks of `chunk` steps, and a chunk in which no decision of the batch is
+        `valid` [B, T] (every episode had ended) is skipped: its logits and values are 0.
+        Differentiable; jit it at the call site.
+        """
+        t = valid.shape[1] if valid is not None else jax.tree.leaves(observations)[0].shape[1]
+        valid = jnp.ones(observations.action_mask.shape[:2], bool) if valid is None else valid
+        chunk = max(1, min(chunk, t))
+        num_chunks = -(-t // chunk)
+        pad = num_chunks * chunk - t
+        if pad:  # repeat the last step, marked invalid
+            observations = jax.tree.map(
+                lambda x: jnp.concatenate([x, jnp.repeat(x[:, -1:], pad, axis=1)], axis=1),
+                observations,
+            )
+            valid = jnp.concatenate([valid, jnp.zeros((valid.shape[0], pad), bool)], axis=1)
+        net = self._network(matmul=True)
+        variables = {"params": params}
+        caches = jax.vmap(lambda i: net.apply(variables, i, method=PolicyNetwork.encode))(instances)
+
+        def decode(cache, obs):
+            return net.apply(variables, cache, obs, method=PolicyNetwork.decode)
+
+        # [B] caches, [B, C] observations. Rematerialised in the backward pass, so a
+        # skipped chunk stores no residuals (zeros would be written for them otherwise).
+        batched = jax.checkpoint(jax.vmap(jax.vmap(decode, in_axes=(None, 0))))
+
+        def run(caches, obs, live):
+            shapes = jax.eval_shape(batched, caches, obs)
+
+            def skip(caches, obs):
+                return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+            return jax.lax.cond(jnp.any(live), batched, skip, caches, obs)
+
+        # A Python loop over the few chunks: static slices, no scan bookkeeping.
+        outs = [
+            run(
+                caches,
+                jax.tree.map(lambda x, i=i: x[:, i * chunk : (i + 1) * chunk], observations),
+                valid[:, i * chunk : (i + 1) * chunk],
+            )
+            for i in range(num_chunks)
+        ]
+        logits = jnp.concatenate([o[0] for o in outs], axis=1)
+        values = jnp.concatenate([o[1] for o in outs], axis=1)
+        return logits[:, :t], values[:, :t]
+
+    def num_params(self, params: Params) -> int:
+        return sum(int(x.size) for x in jax.tree.leaves(params))
+
+
+def make_policy(
+    model_config: ModelConfig, env_config: EnvConfig, key: jax.Array
+) -> tuple[Params, Callable[[Params, Observation], tuple[jax.Array, jax.Array]]]:
+    """(params, apply) for `env_config`: `apply(params, observation) -> (logits [1+K2],
+    value [])`, pure and single-observation (SPEC section 7). Consumes `key`."""
+    model = PolicyModel.create(model_config, env_config)
+    return model.init(key), model.apply
+
+
+# ---------------------------------------------------------------- decisions
+
+
+def slot_nodes(observation: Observation) -> jax.Array:
+    """[1+K2] int32: the node behind each action slot (slot 0 = depot = node 0)."""
+    return jnp.concatenate([jnp.zeros((1,), jnp.int32), observation.customer_nodes])
+
+
+def sample_slot(key: jax.Array, logits: jax.Array) -> jax.Array:
+    """[] int32: a slot drawn from softmax(logits) by inverting the CDF with one uniform
+    (cheaper on CPU than `jax.random.categorical`, which draws one Gumbel per slot).
+    Masked slots (`finfo.min`) have probability exactly 0 and are never drawn.
+    Consumes `key`."""
+    probs = jax.nn.softmax(logits)
+    cdf = jnp.cumsum(probs)
+    u = jax.random.uniform(key, dtype=cdf.dtype) * cdf[-1]
+    return jnp.argmax(cdf > u).astype(jnp.int32)
+
+
+def greedy_slot(logits: jax.Array) -> jax.Array:
+    """[] int32: the most likely slot (ties: the lowest slot)."""
+    return jnp.argmax(logits).astype(jnp.int32)
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelPolicy:
+    """A `jaxvrp.rollout` policy driven by a `PolicyModel`.
+
+    `view="po"` reads `timestep.observation` only (the PO policy); `view="fo"` reads
+    `env.observe_full(state)` (the FO expert). `greedy` takes the argmax instead of a
+    sample. `info` per decision: `log_prob` [] of the chosen slot, `slot` [], `value` [],
+    and with `record_logits` the `logits` [1+K2] and their `nodes` [1+K2] (the
+    slot-to-node map) that training needs. Its carry is the per-episode cache: start a
+    rollout with `carry=policy.init_carry(state)`.
+    """
+
+    model: PolicyModel
+    params: Params
+    view: str = "po"
+    greedy: bool = False
+    record_logits: bool = True
+
+    def __post_init__(self):
+        if self.view not in ("po", "fo"):
+            raise ValueError(f"ModelPolicy.view must be 'po' or 'fo'; got {self.view!r}")
+
+    def init_carry(self, state: State) -> EpisodeCache | None:
+        """The per-episode caches of a batch of states [B]."""
+        return jax.vmap(self.model.init_cache, in_axes=(None, 0))(self.params, state.instance)
+
+    def observation(self, state: State, timestep: TimeStep) -> Observation:
+        if self.view == "po":
+            return timestep.observation
+        return VRPTW(self.model.env_config).observe_full(state)
+
+    def __call__(self, key: jax.Array, state: State, timestep: TimeStep, carry: Any):
+        obs = self.observation(state, timestep)
+        logits, value = self.model.apply_cached(self.params, carry, obs)
+        slot = greedy_slot(logits) if self.greedy else sample_slot(key, logits)
+        info = {
+            "log_prob": jax.nn.log_softmax(logits)[slot],
+            "slot": slot,
+            "value": value,
+        }
+        if self.record_logits:
+            info["logits"] = logits
+            info["nodes"] = slot_nodes(obs)
+        return slot_nodes(obs)[slot], info, carry
+
+
+def make_sampling_policy(model: PolicyModel, params: Params, view: str = "po", **kw) -> ModelPolicy:
+    """A rollout policy that samples from the model's distribution."""
+    return ModelPolicy(model, params, view=view, greedy=False, **kw)
+
+
+def make_greedy_policy(model: PolicyModel, params: Params, view: str = "po", **kw) -> ModelPolicy:
+    """A rollout policy that takes the model's most likely action."""
+    return ModelPolicy(model, params, view=view, greedy=True, **kw)
