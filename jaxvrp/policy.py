@@ -54,10 +54,13 @@ class PolicyModel:
     def init(self, key: jax.Array) -> Params:
         """Fresh parameters (a plain pytree). Consumes `key`."""
         env = VRPTW(self.env_config)
-        key, sub = jax.random.split(key)
-        _, timestep = env.reset(sub, self.env_config.K1, self.env_config.K2)
-        variables = self.network.init(key, timestep.observation)
-        return jax.tree.map(jnp.asarray, dict(variables["params"]))
+
+        def init(key):
+            key, sub = jax.random.split(key)
+            _, timestep = env.reset(sub, self.env_config.K1, self.env_config.K2)
+            return self.network.init(key, timestep.observation)["params"]
+
+        return dict(jax.jit(init)(key))
 
     def apply(self, params: Params, observation: Observation) -> tuple[jax.Array, jax.Array]:
         """(logits [1+K2] with `finfo.min` on masked slots, value []) of one observation."""
@@ -131,7 +134,11 @@ class PolicyModel:
         # skipped chunk stores no residuals (zeros would be written for them otherwise).
         batched = jax.checkpoint(jax.vmap(jax.vmap(decode, in_axes=(None, 0))))
 
-        def run(caches, obs, live):
+        def run(i):
+            obs = jax.tree.map(
+                lambda x: jax.lax.dynamic_slice_in_dim(x, i * chunk, chunk, 1), observations
+            )
+            live = jax.lax.dynamic_slice_in_dim(valid, i * chunk, chunk, 1)
             shapes = jax.eval_shape(batched, caches, obs)
 
             def skip(caches, obs):
@@ -139,17 +146,9 @@ class PolicyModel:
 
             return jax.lax.cond(jnp.any(live), batched, skip, caches, obs)
 
-        # A Python loop over the few chunks: static slices, no scan bookkeeping.
-        outs = [
-            run(
-                caches,
-                jax.tree.map(lambda x, i=i: x[:, i * chunk : (i + 1) * chunk], observations),
-                valid[:, i * chunk : (i + 1) * chunk],
-            )
-            for i in range(num_chunks)
-        ]
-        logits = jnp.concatenate([o[0] for o in outs], axis=1)
-        values = jnp.concatenate([o[1] for o in outs], axis=1)
+        logits, values = jax.lax.map(run, jnp.arange(num_chunks))  # [nC, B, chunk, ...]
+        logits = jnp.swapaxes(logits, 0, 1).reshape(logits.shape[1], -1, logits.shape[-1])
+        values = jnp.swapaxes(values, 0, 1).reshape(values.shape[1], -1)
         return logits[:, :t], values[:, :t]
 
     def num_params(self, params: Params) -> int:

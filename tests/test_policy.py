@@ -1,0 +1,577 @@
+"""The policy network (SPEC sections 4 and 7): contract, masks, leaks, equivariance."""
+
+from __future__ import annotations
+
+import functools
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxvrp import (
+    PENDING,
+    SERVED,
+    VRPTW,
+    EnvConfig,
+    ModelConfig,
+    PolicyModel,
+    batch_reset,
+    make_greedy_policy,
+    make_nearest_feasible,
+    make_policy,
+    make_sampling_policy,
+    rollout,
+)
+from jaxvrp.cost import policy_flops, xla_flops
+from jaxvrp.policy import ModelPolicy, sample_slot, slot_nodes
+
+ENV = EnvConfig(num_customers=12, num_vehicles=4, max_k1=2, max_k2=6, dynamic_ratio=0.5)
+K1, K2 = 2, 4  # the PO view used below: fewer than the buffers, so some slots are padding
+FMIN = jnp.finfo(jnp.float32).min
+CASES = [("fast", True), ("fast", False), ("transformer", True), ("transformer", False)]
+
+
+@pytest.fixture(scope="module", params=CASES, ids=[f"{v}-share{s}" for v, s in CASES])
+def model_params(request):
+    variant, share = request.param
+    model = PolicyModel.create(ModelConfig.small(variant=variant, share_value=share), ENV)
+    return model, model.init(jax.random.key(0))
+
+
+@pytest.fixture(scope="module", params=["fast", "transformer"])
+def shared_model(request):
+    """One model per variant (shared trunk), for the tests that compile rollouts."""
+    model = PolicyModel.create(ModelConfig.small(variant=request.param), ENV)
+    return model, model.init(jax.random.key(0))
+
+
+@functools.cache
+def _episode_fns(config: EnvConfig):
+    env = VRPTW(config)
+    policy = make_nearest_feasible(config)
+
+    def advance(state, ts, steps):
+        def body(carry, _):
+            node, _, _ = policy(None, *carry, None)
+            return env.step(carry[0], node), None
+
+        return jax.lax.scan(body, (state, ts), None, length=steps)[0]
+
+    return jax.jit(env.reset, static_argnums=(1, 2)), jax.jit(advance, static_argnums=2)
+
+
+def mid_episode(env: VRPTW, seed: int, k1: int = K1, k2: int = K2, steps: int = 6):
+    """A state some decisions into an episode (vehicles spread out, customers served)."""
+    reset, advance = _episode_fns(env.config)
+    state, ts = reset(jax.random.key(seed), k1, k2)
+    return advance(state, ts, steps)
+
+
+@functools.cache
+def jitted(model):
+    return jax.jit(model.apply), jax.jit(model.init_cache), jax.jit(model.apply_cached)
+
+
+def both_paths(model, params, state, obs):
+    """(logits, value) from `apply` and from `apply_cached` with a cache of `state`."""
+    apply, init_cache, apply_cached = jitted(model)
+    cache = init_cache(params, state.instance)
+    return apply(params, obs), apply_cached(params, cache, obs)
+
+
+# ------------------------------------------------------------------ contract
+
+
+def test_make_policy_contract():
+    params, apply = make_policy(ModelConfig.small(), ENV, jax.random.key(1))
+    assert isinstance(params, dict)
+    assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(params))
+    env = VRPTW(ENV)
+    _, ts = env.reset(jax.random.key(2), K1, K2)
+    logits, value = apply(params, ts.observation)
+    chex.assert_shape(logits, (1 + ENV.K2,))
+    chex.assert_shape(value, ())
+    assert logits.dtype == jnp.float32 and value.dtype == jnp.float32
+    np.testing.assert_array_equal(logits == FMIN, ~ts.observation.action_mask)
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_shapes_single_and_batch_512(shared_model, jit):
+    model, params = shared_model
+    env = VRPTW(ENV)
+    state, ts = env.reset(jax.random.key(3), K1, K2)
+    apply = jax.jit(model.apply) if jit else model.apply
+    logits, value = apply(params, ts.observation)
+    chex.assert_shape(logits, (1 + ENV.K2,))
+    chex.assert_shape(value, ())
+    logits_fo, _ = apply(params, env.observe_full(state))
+    chex.assert_shape(logits_fo, (1 + ENV.num_customers,))
+    if not jit:
+        return  # batch 512 compiled only: op-by-op it takes long and proves nothing more
+    states, tss = batch_reset(env, jax.random.key(4), 512, K1, K2)
+    logits, value = jax.jit(jax.vmap(model.apply, in_axes=(None, 0)))(params, tss.observation)
+    chex.assert_shape(logits, (512, 1 + ENV.K2))
+    chex.assert_shape(value, (512,))
+    chex.assert_tree_all_finite(value)
+    caches = jax.vmap(model.init_cache, in_axes=(None, 0))(params, states.instance)
+    cached = jax.jit(jax.vmap(model.apply_cached, in_axes=(None, 0, 0)))
+    logits_c, value_c = cached(params, caches, tss.observation)
+    chex.assert_shape(logits_c, (512, 1 + ENV.K2))
+    chex.assert_shape(value_c, (512,))
+
+
+def test_jit_equals_no_jit(model_params):
+    model, params = model_params
+    env = VRPTW(ENV)
+    state, ts = mid_episode(env, 5)
+    cache = model.init_cache(params, state.instance)
+    eager = model.apply(params, ts.observation)
+    jitted = jax.jit(model.apply)(params, ts.observation)
+    chex.assert_trees_all_close(eager, jitted, rtol=1e-5, atol=1e-5)
+    eager = model.apply_cached(params, cache, ts.observation)
+    jitted = jax.jit(model.apply_cached)(
+        params, jax.jit(model.init_cache)(params, state.instance), ts.observation
+    )
+    chex.assert_trees_all_close(eager, jitted, rtol=1e-5, atol=1e-5)
+
+
+def test_apply_traces_once(model_params):
+    model, params = model_params
+    env = VRPTW(ENV)
+    _, ts1 = env.reset(jax.random.key(6), K1, K2)
+    _, ts2 = env.reset(jax.random.key(7), K1, K2)
+    chex.clear_trace_counter()
+    apply = jax.jit(chex.assert_max_traces(model.apply, n=1))
+    apply(params, ts1.observation)
+    apply(params, ts2.observation)
+
+
+def test_params_pass_through_jit_scan_and_files(model_params, tmp_path):
+    model, params = model_params
+    env = VRPTW(ENV)
+    _, ts = env.reset(jax.random.key(8), K1, K2)
+    ref = model.apply(params, ts.observation)
+    same = jax.jit(lambda p: p)(params)
+    chex.assert_trees_all_equal(same, params)
+
+    def body(p, _):  # parameters as a scan carry
+        return jax.tree.map(lambda x: x * 1.0, p), None
+
+    scanned, _ = jax.lax.scan(body, params, None, length=3)
+    chex.assert_trees_all_equal(scanned, params)
+    leaves, treedef = jax.tree.flatten(params)
+    np.savez(tmp_path / "p.npz", *[np.asarray(x) for x in leaves])
+    with np.load(tmp_path / "p.npz") as f:
+        loaded = jax.tree.unflatten(
+            treedef, [jnp.asarray(f[f"arr_{i}"]) for i in range(len(leaves))]
+        )
+    chex.assert_trees_all_equal(model.apply(loaded, ts.observation), ref)
+
+
+def test_model_config_validation():
+    for kwargs, field in [
+        ({"variant": "lstm"}, "variant"),
+        ({"embed_dim": 0}, "embed_dim"),
+        ({"embed_dim": 32, "num_heads": 3}, "num_heads"),
+        ({"num_layers": 1.5}, "num_layers"),
+        ({"ff_dim": True}, "ff_dim"),
+        ({"clip": 0.0}, "clip"),
+        ({"clip": float("nan")}, "clip"),
+        ({"share_value": 1}, "share_value"),
+    ]:
+        with pytest.raises(ValueError, match=rf"ModelConfig\.{field}"):
+            ModelConfig(**kwargs)
+    with pytest.raises(ValueError, match=r"ModelPolicy\.view"):
+        ModelPolicy(None, None, view="full")
+
+
+def test_auto_variant_is_fast_on_cpu_and_defaults_match_the_field():
+    cfg = ModelConfig()
+    assert (cfg.embed_dim, cfg.num_heads, cfg.num_layers) == (128, 8, 3)
+    expected = "fast" if jax.default_backend() == "cpu" else "transformer"
+    assert cfg.resolved().variant == expected
+    assert PolicyModel.create(cfg, ENV).model_config.variant == expected
+
+
+# ------------------------------------------------------------------ masks
+
+
+def test_masked_slots_get_zero_probability_and_clipped_logits(model_params):
+    model, params = model_params
+    env = VRPTW(ENV)
+    state, ts = mid_episode(env, 9)
+    obs = ts.observation
+    assert not bool(jnp.all(obs.action_mask))  # some padding slots to check
+    for logits, _ in both_paths(model, params, state, obs):
+        probs = jax.nn.softmax(logits)
+        assert bool(jnp.all(probs[~obs.action_mask] == 0.0))
+        np.testing.assert_allclose(float(jnp.sum(probs)), 1.0, rtol=1e-6)
+        valid = logits[obs.action_mask]
+        assert bool(jnp.all(jnp.abs(valid) <= model.model_config.clip))
+
+
+def _only_depot_state(env: VRPTW, seed: int):
+    state, _ = env.reset(jax.random.key(seed), K1, K2)
+    state = state.replace(status=jnp.full_like(state.status, SERVED))
+    return state, env.observe(state, K1, K2)
+
+
+def test_gradients_finite_under_masks_and_when_only_the_depot_is_valid(model_params):
+    model, params = model_params
+    env = VRPTW(ENV)
+    state, ts = mid_episode(env, 10)
+    depot_state, depot_obs = _only_depot_state(env, 11)
+    assert bool(depot_obs.action_mask[0]) and not bool(jnp.any(depot_obs.action_mask[1:]))
+
+    def loss(p, st, obs):
+        cache = model.init_cache(p, st.instance)
+        out = []
+        for logits, value in (model.apply(p, obs), model.apply_cached(p, cache, obs)):
+            logp = jax.nn.log_softmax(logits)
+            # the log-probs of the valid slots, and an entropy over all slots
+            probs = jnp.exp(logp)
+            entropy = -jnp.sum(jnp.where(obs.action_mask, probs * logp, 0.0))
+            out.append(jnp.sum(jnp.where(obs.action_mask, logp, 0.0)) + entropy + value**2)
+        return out[0] + out[1]
+
+    grad_fn = jax.jit(jax.value_and_grad(loss))
+    for st, obs in [(state, ts.observation), (depot_state, depot_obs)]:
+        value, grads = grad_fn(params, st, obs)
+        chex.assert_tree_all_finite((value, grads))
+        norm = sum(float(jnp.sum(g**2)) for g in jax.tree.leaves(grads))
+        assert norm > 0
+    for logits, value in both_paths(model, params, depot_state, depot_obs):
+        chex.assert_tree_all_finite((logits, value))
+        np.testing.assert_array_equal(jax.nn.softmax(logits), jnp.eye(1 + ENV.K2)[0])
+
+
+def test_padding_slot_contents_do_not_change_the_output(model_params):
+    """Masked equals sliced, part 1: garbage in unfilled slots is invisible."""
+    model, params = model_params
+    env = VRPTW(ENV)
+    state, _ = mid_episode(env, 12)
+    obs = env.observe(state, 1, K2)  # one of two vehicle slots filled
+    assert not bool(jnp.all(obs.customer_mask)) and not bool(jnp.all(obs.vehicle_mask))
+    noise = jax.random.uniform(
+        jax.random.key(13), obs.customer_features.shape, minval=-50, maxval=50
+    )
+    vnoise = jax.random.uniform(jax.random.key(14), obs.vehicle_features.shape, minval=-9, maxval=9)
+    junk = obs.replace(
+        customer_features=jnp.where(obs.customer_mask[:, None], obs.customer_features, noise),
+        customer_nodes=jnp.where(obs.customer_mask, obs.customer_nodes, 7),
+        vehicle_features=jnp.where(obs.vehicle_mask[:, None], obs.vehicle_features, vnoise),
+        vehicle_ids=jnp.where(obs.vehicle_mask, obs.vehicle_ids, 3),
+    )
+    clean = both_paths(model, params, state, obs)
+    dirty = both_paths(model, params, state, junk)
+    chex.assert_trees_all_equal(clean, dirty)
+
+
+def test_padding_slots_equal_a_sliced_buffer(model_params):
+    """Masked equals sliced, part 2: buffers of exactly (k1, k2) slots give the same
+    logits on the filled slots and the same value."""
+    model, params = model_params
+    env = VRPTW(ENV)
+    state, ts = mid_episode(env, 15)
+    k1, k2 = int(state.k1), int(state.k2)
+    filled = int(jnp.sum(ts.observation.customer_mask))
+    small_env = VRPTW(EnvConfig(**{**ENV.__dict__, "max_k1": k1, "max_k2": k2}))
+    small_obs = small_env.observe(state, k1, k2)
+    assert small_obs.customer_mask.shape == (k2,)
+    big = both_paths(model, params, state, ts.observation)
+    small = both_paths(model, params, state, small_obs)
+    for (lb, vb), (ls, vs) in zip(big, small, strict=True):
+        np.testing.assert_allclose(ls[: 1 + filled], lb[: 1 + filled], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(vs, vb, rtol=1e-5, atol=1e-5)
+
+
+# ------------------------------------------------------------------ no leak
+
+
+def _unobserved_pending(state, obs):
+    observed = set(np.asarray(obs.customer_nodes[obs.customer_mask]).tolist())
+    pending = np.flatnonzero(np.asarray(state.status) == PENDING) + 1
+    return [int(j) for j in pending if j not in observed]
+
+
+def _assert_same_view(env, a, b):
+    """Precondition of a leak test: the change is outside the acting vehicle's view."""
+    chex.assert_trees_all_equal(
+        env.observe(a, int(a.k1), int(a.k2)), env.observe(b, int(b.k1), int(b.k2))
+    )
+
+
+def _changed_customer(state, j, **fields):
+    inst = state.instance
+    i = j - 1
+    updates = {name: getattr(inst, name).at[i].set(v) for name, v in fields.items()}
+    return state.replace(instance=inst.replace(**updates))
+
+
+def test_unobserved_customers_and_vehicles_leave_po_logits_bit_identical(model_params):
+    model, params = model_params
+    env = VRPTW(ENV)
+    checked = 0
+    for seed in range(16, 24):
+        state, ts = mid_episode(env, seed)
+        if bool(state.done):
+            continue
+        obs = ts.observation
+        ref = both_paths(model, params, state, obs)
+        variants = []
+        hidden = [int(j) + 1 for j in np.flatnonzero(np.asarray(state.status) == 0)]
+        for j in _unobserved_pending(state, obs)[:2] + hidden[:1]:
+            inst = state.instance
+            pos = node_xy = inst.customer_xy[j - 1]
+            here = env.observe_full(state).self_features[:2]
+            far = jnp.clip(here + 2.0 * (node_xy - here), 0, ENV.grid_size)  # farther away
+            variants += [
+                _changed_customer(state, j, customer_xy=far),
+                _changed_customer(state, j, ready=0.0, due=ENV.horizon),
+                _changed_customer(state, j, service=29.0, price=5.0, has_tw=False),
+                _changed_customer(state, j, reveal=3.0),
+                state.replace(status=state.status.at[j - 1].set(SERVED)),
+            ]
+            del pos
+        seen = {int(v) for v in np.asarray(obs.vehicle_ids[obs.vehicle_mask])}
+        for v in range(ENV.num_vehicles):
+            if v == int(state.vehicle) or v in seen:
+                continue
+            variants += [
+                state.replace(vehicle_avail=state.vehicle_avail.at[v].add(17.0)),
+                state.replace(vehicle_done=state.vehicle_done.at[v].set(True)),
+            ]
+        for changed in variants:
+            _assert_same_view(env, state, changed)
+            # The cache is rebuilt from the changed instance: it holds the change.
+            out = both_paths(model, params, changed, env.observe(changed, K1, K2))
+            chex.assert_trees_all_equal(out, ref)
+            checked += 1
+    assert checked >= 20
+
+
+def test_observed_customers_and_vehicles_change_the_logits(model_params):
+    model, params = model_params
+    env = VRPTW(ENV)
+    state, ts = mid_episode(env, 25)
+    obs = ts.observation
+    assert bool(obs.customer_mask[0]) and bool(obs.vehicle_mask[0])
+    ref = both_paths(model, params, state, obs)
+    j = int(obs.customer_nodes[0])
+    v = int(obs.vehicle_ids[0])
+    due = float(state.instance.due[j - 1])
+    for changed in [
+        _changed_customer(state, j, due=due + 40.0),
+        _changed_customer(state, j, service=float(state.instance.service[j - 1]) + 7.0),
+        state.replace(vehicle_avail=state.vehicle_avail.at[v].add(60.0)),
+    ]:
+        out = both_paths(model, params, changed, env.observe(changed, K1, K2))
+        for (l_ref, _), (l_new, _) in zip(ref, out, strict=True):
+            assert not bool(jnp.all(l_ref == l_new))
+
+
+# ------------------------------------------------------------------ equivariance
+
+
+def test_permuting_observed_customers_permutes_the_logits(model_params):
+    model, params = model_params
+    env = VRPTW(ENV)
+    state, ts = mid_episode(env, 26)
+    obs = ts.observation
+    filled = int(jnp.sum(obs.customer_mask))
+    assert filled >= 3
+    perm = np.arange(ENV.K2)
+    perm[:filled] = np.random.default_rng(0).permutation(filled)
+    shuffled = obs.replace(
+        customer_features=obs.customer_features[perm],
+        customer_nodes=obs.customer_nodes[perm],
+        customer_mask=obs.customer_mask[perm],
+        action_mask=obs.action_mask[np.concatenate([[0], perm + 1])],
+    )
+    vperm = np.arange(ENV.K1)[::-1].copy() if int(jnp.sum(obs.vehicle_mask)) == ENV.K1 else None
+    if vperm is not None:
+        shuffled = shuffled.replace(
+            vehicle_features=obs.vehicle_features[vperm],
+            vehicle_ids=obs.vehicle_ids[vperm],
+            vehicle_mask=obs.vehicle_mask[vperm],
+        )
+    for (lo, vo), (ls, vs) in zip(
+        both_paths(model, params, state, obs),
+        both_paths(model, params, state, shuffled),
+        strict=True,
+    ):
+        slot_perm = np.concatenate([[0], perm + 1])
+        np.testing.assert_allclose(ls, lo[slot_perm], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(vs, vo, rtol=1e-5, atol=1e-5)
+
+
+# ------------------------------------------------------------------ cached paths
+
+
+def test_cached_and_episode_paths_equal_apply(model_params):
+    model, params = model_params
+    env = VRPTW(ENV)
+    state, ts = mid_episode(env, 27)
+    for obs in [ts.observation, env.observe_full(state)]:
+        (la, va), (lc, vc) = both_paths(model, params, state, obs)
+        np.testing.assert_allclose(lc, la, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(vc, va, rtol=1e-5, atol=1e-5)
+
+
+def test_episode_and_batch_paths_equal_apply_and_skip_ended_chunks(shared_model):
+    model, params = shared_model
+    env = VRPTW(ENV)
+    states, tss = batch_reset(env, jax.random.key(28), 3, K1, K2)
+    pol = make_greedy_policy(model, params)
+    _, _, traj = jax.jit(
+        lambda s, t: rollout(
+            env, pol, jax.random.key(0), s, t, pol.init_carry(s), record_observations=True
+        )
+    )(states, tss)
+    obs, live = traj.observation, traj.valid  # [B, T, ...]
+    per_step = jax.jit(jax.vmap(jax.vmap(model.apply, in_axes=(None, 0)), in_axes=(None, 0)))(
+        params, obs
+    )
+    episode = jax.jit(jax.vmap(model.apply_episode, in_axes=(None, 0, 0)))(
+        params, states.instance, obs
+    )
+    chex.assert_trees_all_close(episode, per_step, rtol=1e-4, atol=1e-4)
+    # Chunks where every episode has ended are skipped (zeros); the rest are computed.
+    batch = jax.jit(model.apply_batch, static_argnames="chunk")
+    logits, values = batch(params, states.instance, obs, live, chunk=16)
+    t_end = int(jnp.max(jnp.sum(live, axis=1)))
+    first_skipped = -(-t_end // 16) * 16
+    assert first_skipped < live.shape[1]
+    assert bool(jnp.all(logits[:, first_skipped:] == 0))
+    assert bool(jnp.all(values[:, first_skipped:] == 0))
+    chex.assert_trees_all_close(
+        jax.tree.map(lambda x: x[:, :first_skipped], (logits, values)),
+        jax.tree.map(lambda x: x[:, :first_skipped], per_step),
+        rtol=1e-4,
+        atol=1e-4,
+    )
+
+    def loss(p):
+        _, v = model.apply_batch(p, states.instance, obs, live, chunk=16)
+        return jnp.sum(jnp.where(live, v, 0.0))
+
+    grads = jax.jit(jax.grad(loss))(params)
+    chex.assert_tree_all_finite(grads)
+    assert sum(float(jnp.sum(g**2)) for g in jax.tree.leaves(grads)) > 0
+
+
+def test_unshared_critic_has_its_own_trunk():
+    model = PolicyModel.create(ModelConfig.small(variant="fast", share_value=False), ENV)
+    params = model.init(jax.random.key(29))
+    assert set(params) == {"actor", "critic", "value_head"}
+    env = VRPTW(ENV)
+    state, ts = mid_episode(env, 30)
+    obs = env.observe_full(state)
+    g_value = jax.jit(jax.grad(lambda p: model.apply(p, obs)[1]))(params)
+    g_logit = jax.jit(
+        jax.grad(lambda p: jnp.sum(jnp.where(obs.action_mask, model.apply(p, obs)[0], 0)))
+    )(params)
+    assert all(bool(jnp.all(g == 0)) for g in jax.tree.leaves(g_value["actor"]))
+    assert all(bool(jnp.all(g == 0)) for g in jax.tree.leaves(g_logit["critic"]))
+    shared = PolicyModel.create(ModelConfig.small(variant="fast"), ENV)
+    p_shared = shared.init(jax.random.key(29))
+    assert set(p_shared) == {"actor", "value_head"}
+    g_value = jax.jit(jax.grad(lambda p: shared.apply(p, obs)[1]))(p_shared)
+    assert any(bool(jnp.any(g != 0)) for g in jax.tree.leaves(g_value["actor"]))
+
+
+# ------------------------------------------------------------------ decisions
+
+
+def test_greedy_rollout_takes_the_argmax_and_fo_view_sees_every_customer(shared_model):
+    model, params = shared_model
+    # The expert's actions are valid where the episode's k is the FO view (M-1, N).
+    fo_env = EnvConfig(**{**ENV.__dict__, "max_k1": None, "max_k2": None})
+    fo_model = PolicyModel.create(model.model_config, fo_env)
+    for view, width in [("po", ENV.K2), ("fo", ENV.num_customers)]:
+        m, cfg = (model, ENV) if view == "po" else (fo_model, fo_env)
+        env = VRPTW(cfg)
+        k1, k2 = (K1, K2) if view == "po" else (cfg.num_vehicles - 1, cfg.num_customers)
+        states, tss = batch_reset(env, jax.random.key(31), 8, k1, k2)
+        pol = make_greedy_policy(m, params, view=view)
+        _, _, traj = jax.jit(
+            lambda s, t, pol=pol, env=env: rollout(
+                env, pol, jax.random.key(0), s, t, pol.init_carry(s)
+            )
+        )(states, tss)
+        logits, slot = traj.info["logits"], traj.info["slot"]
+        chex.assert_shape(logits, (8, cfg.max_steps, 1 + width))
+        live = traj.valid
+        np.testing.assert_array_equal(
+            jnp.where(live, slot, 0), jnp.where(live, jnp.argmax(logits, -1), 0)
+        )
+        nodes = jnp.take_along_axis(traj.info["nodes"], slot[..., None], -1)[..., 0]
+        np.testing.assert_array_equal(jnp.where(live, traj.action, 0), jnp.where(live, nodes, 0))
+        assert not bool(jnp.any(traj.invalid_action))
+        logp = jnp.take_along_axis(jax.nn.log_softmax(logits), slot[..., None], -1)[..., 0]
+        np.testing.assert_allclose(  # info after the end is zeros: compare live steps
+            jnp.where(live, traj.info["log_prob"], 0),
+            jnp.where(live, logp, 0),
+            rtol=1e-5,
+            atol=1e-5,
+        )
+
+
+def test_sampling_rollout_only_takes_valid_actions(shared_model):
+    model, params = shared_model
+    env = VRPTW(ENV)
+    states, tss = batch_reset(env, jax.random.key(32), 16, K1, K2)
+    pol = make_sampling_policy(model, params)
+    _, _, traj = jax.jit(
+        lambda s, t: rollout(env, pol, jax.random.key(1), s, t, pol.init_carry(s))
+    )(states, tss)
+    assert not bool(jnp.any(traj.invalid_action))
+    logp = jnp.take_along_axis(
+        jax.nn.log_softmax(traj.info["logits"]), traj.info["slot"][..., None], -1
+    )[..., 0]
+    live = traj.valid
+    np.testing.assert_allclose(
+        jnp.where(live, traj.info["log_prob"], 0), jnp.where(live, logp, 0), rtol=1e-5, atol=1e-5
+    )
+    chex.assert_tree_all_finite(traj.info["log_prob"])
+
+
+def test_sample_slot_follows_the_distribution_and_never_picks_masked_slots():
+    mask = jnp.array([True, False, True, True, False, True])
+    logits = jnp.where(mask, jnp.array([0.0, 3.0, 1.0, -1.0, 5.0, 0.5]), FMIN)
+    keys = jax.random.split(jax.random.key(33), 20000)
+    slots = np.asarray(jax.jit(jax.vmap(sample_slot, in_axes=(0, None)))(keys, logits))
+    counts = np.bincount(slots, minlength=6) / len(slots)
+    probs = np.asarray(jax.nn.softmax(logits))
+    assert counts[1] == 0 and counts[4] == 0
+    np.testing.assert_allclose(counts, probs, atol=0.015)
+    only_depot = jnp.where(jnp.arange(6) == 0, 0.0, FMIN)
+    assert set(np.asarray(jax.vmap(sample_slot, in_axes=(0, None))(keys[:500], only_depot))) == {0}
+
+
+def test_slot_nodes_maps_slots_to_nodes():
+    env = VRPTW(ENV)
+    _, ts = env.reset(jax.random.key(34), K1, K2)
+    nodes = slot_nodes(ts.observation)
+    assert int(nodes[0]) == 0
+    np.testing.assert_array_equal(nodes[1:], ts.observation.customer_nodes)
+
+
+# ------------------------------------------------------------------ cost
+
+
+def test_flops_are_counted_and_fast_is_cheaper_per_decision():
+    a, b = jnp.ones((8, 16)), jnp.ones((16, 4))
+    assert xla_flops(lambda x, y: x @ y, a, b) == pytest.approx(2 * 8 * 16 * 4, rel=0.01)
+    env_cfg = EnvConfig(num_customers=10, num_vehicles=3)
+    out = {}
+    for variant in ["fast", "transformer"]:
+        model = PolicyModel.create(ModelConfig.small(variant=variant), env_cfg)
+        out[variant] = policy_flops(model, model.init(jax.random.key(35)))
+        assert all(v >= 0 for v in out[variant].values())
+        assert out[variant]["decision_fo"] > 0
+    assert out["transformer"]["episode_cache"] == 0
+    assert out["fast"]["episode_cache"] > 0
+    assert out["fast"]["decision_fo"] < out["transformer"]["decision_fo"] / 3
