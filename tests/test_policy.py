@@ -30,7 +30,8 @@ from jaxvrp.policy import ModelPolicy, sample_slot, slot_nodes
 ENV = EnvConfig(num_customers=12, num_vehicles=4, max_k1=2, max_k2=6, dynamic_ratio=0.5)
 K1, K2 = 2, 4  # the PO view used below: fewer than the buffers, so some slots are padding
 FMIN = jnp.finfo(jnp.float32).min
-CASES = [("fast", True), ("fast", False), ("transformer", True), ("transformer", False)]
+# Both variants with the shared trunk; the separate critic trunk has its own test below.
+CASES = [("fast", True), ("transformer", True)]
 
 
 @pytest.fixture(scope="module", params=CASES, ids=[f"{v}-share{s}" for v, s in CASES])
