@@ -1,8 +1,10 @@
 """Compute cost of the policy: FLOPs per decision from XLA's cost analysis.
 
-XLA counts every floating-point operation of the compiled program (matrix products as
+XLA counts the floating-point operations of the compiled program (matrix products as
 2 m n k, elementwise ops as one per element), so the figures include softmax, LayerNorm
-and feature scaling, not only the matrix products.
+and feature scaling, not only the matrix products. The body of a loop or a `cond` is
+counted once, not per iteration: use these functions on loop-free programs (one
+decision, one cache), as `policy_flops` does.
 """
 
 from __future__ import annotations
