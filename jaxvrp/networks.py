@@ -370,14 +370,14 @@ class PolicyNetwork(nn.Module):
         tables = {"actor": cache.actor, "critic": cache.critic}
         return self._fast(tables, dyn, mask, obs, obs.customer_nodes)
 
-    def _fast(self, tables, dyn, cust_mask, obs, slot_nodes):
+    def _shared_inputs(self, obs):
+        """(self [6], depot [3], vehicles [K1, 5], vehicle mask [K1]) of both variants."""
         s = self.scales
-        rest = (
-            feats.self_inputs(obs, s),
-            feats.depot_inputs(obs, s),
-            feats.vehicle_inputs(obs, s),
-            obs.vehicle_mask,
-        )
+        vehicles = feats.vehicle_inputs(obs, s)
+        return feats.self_inputs(obs, s), feats.depot_inputs(obs, s), vehicles, obs.vehicle_mask
+
+    def _fast(self, tables, dyn, cust_mask, obs, slot_nodes):
+        rest = self._shared_inputs(obs)
         cust, depot, ctx = self.actor.decode(tables["actor"], dyn, cust_mask, *rest)
         if slot_nodes is not None:  # node order -> slot order
             cust = jnp.take(cust, jnp.maximum(slot_nodes - 1, 0), mode="clip")
@@ -388,15 +388,8 @@ class PolicyNetwork(nn.Module):
         return logits, self.value_head(ctx)
 
     def _transformer(self, obs):
-        s = self.scales
-        inputs = (
-            feats.self_inputs(obs, s),
-            feats.depot_inputs(obs, s),
-            feats.vehicle_inputs(obs, s),
-            obs.vehicle_mask,
-            feats.customer_inputs(obs, s),
-            obs.customer_mask,
-        )
+        customers = feats.customer_inputs(obs, self.scales)
+        inputs = (*self._shared_inputs(obs), customers, obs.customer_mask)
         compat, ctx = self.actor(*inputs)
         if self.critic is not None:
             _, ctx = self.critic(*inputs)
