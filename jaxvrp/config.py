@@ -163,7 +163,10 @@ class ModelConfig:
         backend, "fast" on CPU (resolved by `make_policy`; `resolved()` does it here).
       embed_dim: width D of every token / query embedding.
       num_heads: attention heads; must divide `embed_dim`.
-      num_layers: transformer layers ("transformer") or cross-attention rounds ("fast").
+      num_layers: transformer layers ("transformer"); per-customer encoder blocks, run
+        once per episode ("fast", no mixing across customers).
+      decoder_layers: "fast" only: masked cross-attention rounds per decision (the
+        attention model's decoder has one glimpse, the default).
       ff_dim: hidden width of the feed-forward blocks.
       clip: C of the pointer head, logits = C tanh(compatibility).
       share_value: the value head shares the trunk with the policy head (the paper's
@@ -174,6 +177,7 @@ class ModelConfig:
     embed_dim: int = 128
     num_heads: int = 8
     num_layers: int = 3
+    decoder_layers: int = 1
     ff_dim: int = 512
     clip: float = 10.0
     share_value: bool = True
@@ -181,7 +185,7 @@ class ModelConfig:
     def __post_init__(self) -> None:
         v = self.variant
         _check_model(v in (*VARIANTS, "auto"), "variant", f"one of {(*VARIANTS, 'auto')}", v)
-        for name in ("embed_dim", "num_heads", "num_layers", "ff_dim"):
+        for name in ("embed_dim", "num_heads", "num_layers", "decoder_layers", "ff_dim"):
             x = getattr(self, name)
             _check_model(_int(x) and x >= 1, name, "an int >= 1", x)
         d, h = self.embed_dim, self.num_heads

@@ -46,24 +46,26 @@ def pointer_logits(compat: jax.Array, mask: jax.Array, clip: float) -> jax.Array
 
 
 def head_scores(keys: jax.Array, q: jax.Array, matmul: bool) -> jax.Array:
-    """[H, C]: q_h . K[h, :, c] for keys [H, dh, C] and queries [H, dh].
+    """[T, H, C]: q[t, h] . K[h, :, c] for keys [H, dh, C] and queries [T, H, dh].
 
     `matmul=False` writes it as dh fused multiply-adds, the fastest form for one query
     per episode (XLA:CPU runs the vmapped `einsum` as thousands of tiny matrix products);
-    `matmul=True` uses `einsum`, which becomes real matrix products (and cheap gradients)
-    when many queries share the keys, as in the training pass over a whole episode.
+    `matmul=True` uses per-head matrix products, which pay (with cheap gradients) when
+    many queries share the keys, as in the training pass over a whole episode.
     """
     if matmul:
-        return jnp.einsum("hdc,hd->hc", keys, q)
-    out = keys[:, 0] * q[:, 0, None]
+        return jnp.swapaxes(jnp.einsum("htd,hdc->htc", jnp.swapaxes(q, 0, 1), keys), 0, 1)
+    out = keys[None, :, 0] * q[:, :, 0, None]
     for j in range(1, keys.shape[1]):
-        out = out + keys[:, j] * q[:, j, None]
+        out = out + keys[None, :, j] * q[:, :, j, None]
     return out
 
 
-def head_read(w: jax.Array, values: jax.Array) -> jax.Array:
-    """[H, dh]: sum_c w[h, c] V[h, :, c] for weights [H, C] and values [H, dh, C]."""
-    return jnp.einsum("hc,hdc->hd", w, values)
+def head_read(w: jax.Array, values: jax.Array, matmul: bool) -> jax.Array:
+    """[T, H, dh]: sum_c w[t, h, c] V[h, :, c] for weights [T, H, C] and values [H, dh, C]."""
+    if matmul:
+        return jnp.swapaxes(jnp.einsum("htc,hdc->htd", jnp.swapaxes(w, 0, 1), values), 0, 1)
+    return jnp.einsum("thc,hdc->thd", w, values)
 
 
 class FeedForward(nn.Module):
@@ -148,7 +150,12 @@ class TransformerTrunk(nn.Module):
 
 
 class FastTrunk(nn.Module):
-    """Per-episode customer embeddings, then masked cross-attention per decision."""
+    """Per-episode customer embeddings, then masked cross-attention per decision.
+
+    `decode` takes T decisions at once (a leading axis on every per-decision input;
+    T = 1 in a rollout): the T queries of one episode share its per-customer tables,
+    so with `matmul` the table products become per-head matrix products.
+    """
 
     config: ModelConfig
     with_pointer: bool = True
@@ -156,10 +163,10 @@ class FastTrunk(nn.Module):
 
     def setup(self):
         cfg = self.config
-        d, layers = cfg.embed_dim, cfg.num_layers
+        d, layers = cfg.embed_dim, cfg.decoder_layers
         self.static_embed = nn.Dense(d)
-        self.static_norm = nn.LayerNorm()
-        self.static_ff = FeedForward(cfg.ff_dim)
+        self.static_norm = [nn.LayerNorm() for _ in range(cfg.num_layers)]
+        self.static_ff = [FeedForward(cfg.ff_dim) for _ in range(cfg.num_layers)]
         self.static_out_norm = nn.LayerNorm()
         # Keys and values of every round (+ the pointer keys), from the embedding alone;
         # separate layers, since slices of one fused projection cost copies in backward.
@@ -167,12 +174,12 @@ class FastTrunk(nn.Module):
         self.context_embed = nn.Dense(d)
         self.query_norm = [nn.LayerNorm() for _ in range(layers)]
         self.query_proj = [nn.Dense(d) for _ in range(layers)]
-        # Tokens whose keys and values are linear in a few raw features, applied on the
-        # query side (see `linear_scores`): customers' dynamic part, vehicles, the depot.
-        mm = self.matmul
-        self.dyn_kv = [LinearTokens(NUM_DYNAMIC, d, mm, bias=False) for _ in range(layers)]
-        self.vehicle_kv = [LinearTokens(NUM_VEHICLE, d, mm) for _ in range(layers)]
-        self.depot_kv = [LinearTokens(NUM_DEPOT, d, mm) for _ in range(layers)]
+        # Keys and values linear in a few raw features, applied on the query side
+        # (`LinearTokens`): the customers' dynamic part, and the other tokens (the depot
+        # and the vehicles, one set).
+        h, mm = cfg.num_heads, self.matmul
+        self.dynamic_kv = [LinearTokens(NUM_DYNAMIC, d, h, mm) for _ in range(layers)]
+        self.other_kv = [LinearTokens(NUM_OTHER, d, h, mm) for _ in range(layers)]
         self.attn_out = [nn.Dense(d) for _ in range(layers)]
         # One feed-forward block after the last round (an attention-model decoder has
         # none): per-round blocks would triple the cost of a decision.
@@ -181,8 +188,8 @@ class FastTrunk(nn.Module):
         self.out_norm = nn.LayerNorm()
         if self.with_pointer:
             self.pointer_query = nn.Dense(d)
-            self.pointer_dyn = LinearTokens(NUM_DYNAMIC, d, mm, bias=False, value=False)
-            self.pointer_depot = LinearTokens(NUM_DEPOT, d, mm, value=False)
+            self.pointer_dynamic = LinearTokens(NUM_DYNAMIC, d, 1, mm, value=False)
+            self.pointer_other = LinearTokens(NUM_OTHER, d, 1, mm, value=False)
 
     def encode(self, static_in: jax.Array) -> tuple[jax.Array, ...]:
         """2L (+1) arrays [H, D/H, C]: keys and values of every round (and the pointer
@@ -193,106 +200,147 @@ class FastTrunk(nn.Module):
         c = static_in.shape[0]
         h = cfg.num_heads
         e = self.static_embed(static_in)
-        e = e + self.static_ff(self.static_norm(e))
+        for norm, ff in zip(self.static_norm, self.static_ff, strict=True):
+            e = e + ff(norm(e))
         e = self.static_out_norm(e)
         shape = (c, h, cfg.embed_dim // h)
         return tuple(jnp.transpose(p(e).reshape(shape), (1, 2, 0)) for p in self.static_proj)
 
     def decode(self, table, dyn_in, cust_mask, self_in, depot_in, veh_in, veh_mask):
-        """Cross-attention rounds over the candidates of `table` (2L (+1) x [H, D/H, C])
-        with dynamic features `dyn_in` [7, C] (feature-major) and validity `cust_mask`
-        [C]; the depot (`depot_in` [3]) and the observed vehicles (`veh_in` [K1, 5],
-        `veh_mask` [K1]) are attended to as well.
+        """Cross-attention rounds of T decisions over the candidates of `table`
+        (2L (+1) x [H, D/H, C], shared by the T decisions) with dynamic features
+        `dyn_in` [T, 7, C] (feature-major) and validity `cust_mask` [T, C]; the depot
+        (`depot_in` [T, 3]) and the observed vehicles (`veh_in` [T, K1, 5], `veh_mask`
+        [T, K1]) are attended to as well. `self_in` [T, 6].
 
-        Returns (customer compat [C], depot compat [], context [D]); the compat values
-        are None without a pointer head.
+        Returns (customer compat [T, C], depot compat [T], context [T, D]); the compat
+        values are None without a pointer head.
         """
         cfg = self.config
         d, h = cfg.embed_dim, cfg.num_heads
         dh = d // h
-        dyn_in = jnp.where(cust_mask[None, :], dyn_in, 0.0)
-        veh_in = jnp.where(veh_mask[None, :], veh_in.T, 0.0)  # [5, K1]
-        depot_in = depot_in[:, None]  # [3, 1]
-        k1 = veh_in.shape[1]
-        mask = jnp.concatenate([jnp.ones((1,), bool), veh_mask, cust_mask])  # [1+K1+C]
-        ctx = self.context_embed(self_in)  # [D]
-        for i in range(cfg.num_layers):
-            q = self.query_proj[i](self.query_norm[i](ctx)).reshape(h, dh)
-            scores = jnp.concatenate(
-                [
-                    self.depot_kv[i].scores(depot_in, q),
-                    self.vehicle_kv[i].scores(veh_in, q),
-                    head_scores(table[2 * i], q, self.matmul) + self.dyn_kv[i].scores(dyn_in, q),
-                ],
-                axis=1,
-            ) / math.sqrt(dh)  # [H, 1+K1+C]
-            w = jax.nn.softmax(masked_fill(scores, mask[None, :]), axis=-1)
-            w_dep, w_veh, w_cust = w[:, :1], w[:, 1 : 1 + k1], w[:, 1 + k1 :]
-            read = (
-                self.depot_kv[i].read(depot_in, w_dep)
-                + self.vehicle_kv[i].read(veh_in, w_veh)
-                + head_read(w_cust, table[2 * i + 1])
-                + self.dyn_kv[i].read(dyn_in, w_cust)
-            )  # [H, D/H]
-            ctx = ctx + self.attn_out[i](read.reshape(d))
+        dyn = jnp.where(cust_mask[:, None, :], dyn_in, 0.0)  # [T, 7, C]; empty slots zeroed
+        other = other_inputs(depot_in, veh_in, veh_mask)  # [T, 10, 1+K1]
+        other_mask = jnp.concatenate([jnp.ones_like(veh_mask[:, :1]), veh_mask], axis=1)
+        scale = 1 / math.sqrt(dh)
+        ctx = self.context_embed(self_in)  # [T, D]
+        for i in range(cfg.decoder_layers):
+            q = self.query_proj[i](self.query_norm[i](ctx))  # [T, D]
+            dyn_kv, other_kv = self.dynamic_kv[i], self.other_kv[i]
+            cust = head_scores(table[2 * i], q.reshape(-1, h, dh), self.matmul)
+            cust = cust + dyn_kv.scores(dyn, q)  # [T, H, C]
+            rest = other_kv.scores(other, q)  # [T, H, 1+K1]
+            w_cust, w_rest = two_part_softmax(
+                cust * scale, cust_mask[:, None], rest * scale, other_mask[:, None]
+            )
+            read = head_read(w_cust, table[2 * i + 1], self.matmul).reshape(-1, d)
+            read = read + dyn_kv.read(dyn, w_cust) + other_kv.read(other, w_rest)
+            ctx = ctx + self.attn_out[i](read)
         ctx = ctx + self.ff(self.ff_norm(ctx))
         ctx = self.out_norm(ctx)
         if not self.with_pointer:
             return None, None, ctx
-        q = self.pointer_query(ctx).reshape(1, d)  # one head
-        ptr_keys = table[2 * cfg.num_layers].reshape(1, d, -1)  # [1, D, C]
-        cust = head_scores(ptr_keys, q, self.matmul) + self.pointer_dyn.scores(dyn_in, q)
-        depot = self.pointer_depot.scores(depot_in, q)
-        return cust[0] / math.sqrt(d), depot[0, 0] / math.sqrt(d), ctx
+        q = self.pointer_query(ctx)  # [T, D], one head
+        ptr_keys = table[2 * cfg.decoder_layers].reshape(1, d, -1)  # [1, D, C]
+        cust = head_scores(ptr_keys, q[:, None], self.matmul)[:, 0]
+        cust = cust + self.pointer_dynamic.scores(dyn, q)[:, 0]  # [T, C]
+        depot = self.pointer_other.scores(other[..., :1], q)[:, 0, 0]  # [T]
+        return cust / math.sqrt(d), depot / math.sqrt(d), ctx
+
+
+NUM_OTHER = NUM_DEPOT + NUM_VEHICLE + 2  # + an indicator of each type: its keys' bias
+
+
+def other_inputs(depot_in: jax.Array, veh_in: jax.Array, veh_mask: jax.Array) -> jax.Array:
+    """[T, 10, 1+K1] raw features of the tokens [depot, K1 vehicles]: the depot's 3
+    features, a vehicle's 5, then an indicator of the depot and one of a vehicle (the
+    bias of their keys and values). Each token fills its own rows and zeros the rest;
+    empty vehicle slots are zeroed (their garbage never enters a product)."""
+    t, k1 = veh_in.shape[:2]
+    veh = jnp.where(veh_mask[:, None, :], jnp.swapaxes(veh_in, 1, 2), 0.0)  # [T, 5, K1]
+    zeros, ones = jnp.zeros((t, 1, 1 + k1)), jnp.ones((t, 1, 1))
+    depot = jnp.concatenate(
+        [depot_in[:, :, None], jnp.zeros((t, NUM_VEHICLE, 1)), ones, zeros[..., :1]], 1
+    )
+    vehicles = jnp.concatenate(
+        [jnp.zeros((t, NUM_DEPOT, k1)), veh, zeros[..., 1:], ones.repeat(k1, 2)], 1
+    )
+    return jnp.concatenate([depot, vehicles], axis=2)
+
+
+def two_part_softmax(a, a_mask, b, b_mask):
+    """softmax over the concatenation of a [..., n] and b [..., m], masked with
+    `finfo.min` where their masks are False, as its two parts (the concatenation is
+    never formed)."""
+    a, b = masked_fill(a, a_mask), masked_fill(b, b_mask)
+    top = jax.lax.stop_gradient(jnp.maximum(jnp.max(a, -1), jnp.max(b, -1)))[..., None]
+    ea, eb = jnp.exp(a - top), jnp.exp(b - top)
+    total = jnp.sum(ea, -1, keepdims=True) + jnp.sum(eb, -1, keepdims=True)
+    return ea / total, eb / total
+
+
+def block_diagonal(w: jax.Array, heads: int) -> jax.Array:
+    """[D, H*F]: head h of `w` [F, D] (its columns h*D/H...) on the diagonal block h, so
+    that q @ block_diagonal(w) gives every head's q_h . w_h[f] in one matrix product."""
+    f, d = w.shape
+    blocks = jnp.einsum(
+        "fhd,hg->hdgf", w.reshape(f, heads, d // heads), jnp.eye(heads, dtype=w.dtype)
+    )
+    return blocks.reshape(d, heads * f)
 
 
 class LinearTokens(nn.Module):
-    """Tokens whose key and value are affine in F raw features: k_i = W_k^T x_i + b_k.
+    """Tokens whose key and value are linear in F raw features: k_i = W_k^T x_i.
 
-    Scores and read-outs are computed on the query side, q . k_i = (W_k q) . x_i + q . b_k
-    and sum_i w_i v_i = W_v^T (sum_i w_i x_i) + b_v sum_i w_i, so no [n, D] array is ever
-    formed per decision (it would dominate the cost of a decision and, in the backward
-    pass, the copies of its weight gradient). Tokens are feature-major, x [F, n].
+    Scores and read-outs are computed on the query side, q_h . k_i,h = (W_k,h q_h) . x_i
+    and sum_i w_h,i v_i,h = W_v,h^T (sum_i w_h,i x_i), so no [n, D] array is ever formed
+    per decision (it would dominate the cost of a decision and, in the backward pass,
+    the copies of its weight gradient). Both head-wise products with the weights are
+    one matrix product with a block-diagonal weight. Tokens are feature-major, x [T, F, n]
+    for T decisions; a constant feature gives a token type its bias.
     """
 
     features: int
     dim: int
+    heads: int
     matmul: bool = False  # see `head_scores`
-    bias: bool = True
     value: bool = True
 
     def setup(self):
         init = nn.initializers.lecun_normal()
         self.w_key = self.param("key_kernel", init, (self.features, self.dim))
-        if self.bias:
-            self.b_key = self.param("key_bias", nn.initializers.zeros, (self.dim,))
         if self.value:
             self.w_value = self.param("value_kernel", init, (self.features, self.dim))
-            if self.bias:
-                self.b_value = self.param("value_bias", nn.initializers.zeros, (self.dim,))
 
     def scores(self, x: jax.Array, q: jax.Array) -> jax.Array:
-        """[H, n]: per-head q_h . k_i,h for tokens x [F, n] and queries q [H, dh]."""
-        h, dh = q.shape
-        u = jnp.einsum("fhd,hd->hf", self.w_key.reshape(-1, h, dh), q)  # [H, F]
+        """[T, H, n]: per-head q_h . k_i,h for tokens x [T, F, n] and queries q [T, D]."""
+        u = (q @ block_diagonal(self.w_key, self.heads)).reshape(-1, self.heads, self.features)
         if self.matmul:
-            out = u @ x
-        else:  # F fused multiply-adds
-            out = u[:, 0, None] * x[0][None, :]
-            for f in range(1, self.features):
-                out = out + u[:, f, None] * x[f][None, :]
-        if self.bias:
-            out = out + jnp.sum(self.b_key.reshape(h, dh) * q, axis=1)[:, None]
+            return jnp.einsum("thf,tfn->thn", u, x)
+        out = u[:, :, 0, None] * x[:, None, 0]  # F fused multiply-adds
+        for f in range(1, self.features):
+            out = out + u[:, :, f, None] * x[:, None, f]
         return out
 
     def read(self, x: jax.Array, w: jax.Array) -> jax.Array:
-        """[H, dh]: sum_i w[h, i] v_i,h for tokens x [F, n] and weights w [H, n]."""
-        h, _ = w.shape
-        z = jnp.einsum("hn,fn->hf", w, x)  # [H, F]
-        out = jnp.einsum("hf,fhd->hd", z, self.w_value.reshape(self.features, h, -1))
-        if self.bias:
-            out = out + jnp.sum(w, axis=1)[:, None] * self.b_value.reshape(h, -1)
-        return out
+        """[T, D]: every head's sum_i w[t, h, i] v_i,h for tokens x [T, F, n] and weights
+        w [T, H, n], heads side by side."""
+        z = jnp.einsum("thn,tfn->thf", w, x).reshape(w.shape[0], -1)  # [T, H*F]
+        return z @ block_diagonal(self.w_value, self.heads).T
+
+
+def _same_vehicle_slots(a: tuple, b: tuple) -> tuple[tuple, tuple]:
+    """Two `_node_inputs` tuples with their vehicle slots (K1) padded to the larger
+    count with empty slots (zero features, masked), so they can be stacked."""
+
+    def pad(inputs, k1):
+        *head, veh, mask = inputs
+        extra = k1 - veh.shape[1]
+        veh = jnp.pad(veh, ((0, 0), (0, extra), (0, 0)))
+        return (*head, veh, jnp.pad(mask, ((0, 0), (0, extra))))
+
+    k1 = max(a[-1].shape[1], b[-1].shape[1])
+    return pad(a, k1), pad(b, k1)
 
 
 @struct.dataclass
@@ -343,7 +391,10 @@ class PolicyNetwork(nn.Module):
             "actor": self.actor.encode(static),
             "critic": None if self.critic is None else self.critic.encode(static),
         }
-        return self._fast(tables, dyn, obs.customer_mask, obs, None)
+        many = jax.tree.map(lambda x: x[None], obs)
+        inputs = (dyn[None], obs.customer_mask[None], *jax.vmap(self._shared_inputs)(many))
+        logits, values = self._fast(tables, inputs, many, None)
+        return logits[0], values[0]
 
     def encode(self, instance: Instance) -> EpisodeCache | None:
         """The per-episode cache of "fast" (each customer's keys/values from its own
@@ -362,13 +413,56 @@ class PolicyNetwork(nn.Module):
     def decode(self, cache: EpisodeCache | None, obs: Observation) -> tuple[jax.Array, jax.Array]:
         """(logits [1+K2], value []) using the per-episode cache of `encode`. Customers
         outside the observation's slots are masked out before any softmax."""
+        logits, values = self.decode_many(cache, jax.tree.map(lambda x: x[None], obs))
+        return logits[0], values[0]
+
+    def decode_many(
+        self, cache: EpisodeCache | None, obs: Observation
+    ) -> tuple[jax.Array, jax.Array]:
+        """`decode` of T observations [T, ...] of the episode of `cache`: (logits
+        [T, 1+K2], values [T])."""
         if self.config.variant == "transformer":
-            return self._transformer(obs)
-        s = self.scales
-        dyn = feats.dynamic_in_node_order(cache.customer_xy, cache.ready, cache.due, obs, s)
-        mask = feats.node_mask(obs, self.num_customers)
+            return jax.vmap(self._transformer)(obs)
+        inputs = self._node_inputs(cache, obs)
         tables = {"actor": cache.actor, "critic": cache.critic}
-        return self._fast(tables, dyn, mask, obs, obs.customer_nodes)
+        return self._fast(tables, inputs, obs, obs.customer_nodes)
+
+    def decode_pair(
+        self, cache: EpisodeCache | None, obs: Observation, critic_obs: Observation
+    ) -> tuple[jax.Array, jax.Array]:
+        """(logits [T, 1+K2] of `obs`, values [T] of `critic_obs`): the policy on one view
+        and the centralized critic on another (the FO view) of the same T states, in
+        one pass. With a shared trunk both views go through it together (the cache is
+        the same; a view with fewer vehicle slots is padded with empty ones, which
+        weigh exactly 0); `transformer` runs the two views one after the other."""
+        if self.config.variant == "transformer":
+            return jax.vmap(self._transformer)(obs)[0], jax.vmap(self._transformer)(critic_obs)[1]
+        actor_in = self._node_inputs(cache, obs)
+        critic_in = self._node_inputs(cache, critic_obs)
+        if self.critic is not None:
+            cust, depot, _ = self.actor.decode(cache.actor, *actor_in)
+            _, _, ctx = self.critic.decode(cache.critic, *critic_in)
+            return self._logits(cust, depot, obs, obs.customer_nodes), jax.vmap(self.value_head)(
+                ctx
+            )
+        actor_in, critic_in = _same_vehicle_slots(actor_in, critic_in)
+        both = jax.tree.map(lambda a, c: jnp.concatenate([a, c]), actor_in, critic_in)
+        cust, depot, ctx = self.actor.decode(cache.actor, *both)
+        t = obs.action_mask.shape[0]
+        logits = self._logits(cust[:t], depot[:t], obs, obs.customer_nodes)
+        return logits, jax.vmap(self.value_head)(ctx[t:])
+
+    def _node_inputs(self, cache: EpisodeCache, obs: Observation) -> tuple[jax.Array, ...]:
+        """The inputs of `FastTrunk.decode` for T observations [T, ...], candidates in
+        node order: (dyn [T, 7, N], customer mask [T, N], self [T, 6], depot [T, 3],
+        vehicles [T, K1, 5], vehicle mask [T, K1])."""
+        s = self.scales
+
+        def one(o):
+            dyn = feats.dynamic_in_node_order(cache.customer_xy, cache.ready, cache.due, o, s)
+            return dyn, feats.node_mask(o, self.num_customers), *self._shared_inputs(o)
+
+        return jax.vmap(one)(obs)
 
     def _shared_inputs(self, obs):
         """(self [6], depot [3], vehicles [K1, 5], vehicle mask [K1]) of both variants."""
@@ -376,16 +470,21 @@ class PolicyNetwork(nn.Module):
         vehicles = feats.vehicle_inputs(obs, s)
         return feats.self_inputs(obs, s), feats.depot_inputs(obs, s), vehicles, obs.vehicle_mask
 
-    def _fast(self, tables, dyn, cust_mask, obs, slot_nodes):
-        rest = self._shared_inputs(obs)
-        cust, depot, ctx = self.actor.decode(tables["actor"], dyn, cust_mask, *rest)
-        if slot_nodes is not None:  # node order -> slot order
-            cust = jnp.take(cust, jnp.maximum(slot_nodes - 1, 0), mode="clip")
+    def _fast(self, tables, inputs, obs, slot_nodes):
+        """T decisions: `inputs` as from `_node_inputs` (or in slot order), obs [T, ...],
+        slot_nodes [T, K2] (the node behind each slot, when the candidates are in node
+        order) or None."""
+        cust, depot, ctx = self.actor.decode(tables["actor"], *inputs)
         if self.critic is not None:
-            _, _, ctx = self.critic.decode(tables["critic"], dyn, cust_mask, *rest)
-        compat = jnp.concatenate([depot[None], cust])
-        logits = pointer_logits(compat, obs.action_mask, self.config.clip)
-        return logits, self.value_head(ctx)
+            _, _, ctx = self.critic.decode(tables["critic"], *inputs)
+        return self._logits(cust, depot, obs, slot_nodes), jax.vmap(self.value_head)(ctx)
+
+    def _logits(self, cust, depot, obs, slot_nodes):
+        """[T, 1+K2] pointer logits from customer compat [T, C] and depot compat [T]."""
+        if slot_nodes is not None:  # node order -> slot order
+            cust = jnp.take_along_axis(cust, jnp.clip(slot_nodes - 1, 0, cust.shape[1] - 1), 1)
+        compat = jnp.concatenate([depot[:, None], cust], axis=1)
+        return pointer_logits(compat, obs.action_mask, self.config.clip)
 
     def _transformer(self, obs):
         customers = feats.customer_inputs(obs, self.scales)

@@ -90,11 +90,7 @@ class PolicyModel:
         net = self._network(matmul=True)
         variables = {"params": params}
         cache = net.apply(variables, instance, method=PolicyNetwork.encode)
-
-        def one(obs):
-            return net.apply(variables, cache, obs, method=PolicyNetwork.decode)
-
-        return jax.vmap(one)(observations)
+        return net.apply(variables, cache, observations, method=PolicyNetwork.decode_many)
 
     def apply_batch(
         self,
@@ -102,54 +98,87 @@ class PolicyModel:
         instances: Instance,
         observations: Observation,
         valid: jax.Array | None = None,
+        critic_observations: Observation | None = None,
         chunk: int = 16,
+        group: int = 128,
+        remat: bool = True,
     ) -> tuple[jax.Array, jax.Array]:
         """(logits [B, T, 1+K2], values [B, T]) of a batch of recorded episodes:
-        `instances` [B], `observations` [B, T, ...] (e.g. `Trajectory.observation`).
+        `instances` [B], `observations` [B, T, ...] (e.g. `Trajectory.observation`),
+        `valid` [B, T] (default: all) marking the live decisions. With
+        `critic_observations` [B, T, ...] (another view of the same states, e.g.
+        `Trajectory.full_observation`), the values are those of the centralized critic on
+        that view, computed in the same pass as the logits (stage 2 of SPEC section 5).
 
-        The per-episode cache is built once per instance; the decisions then go through
-        in time chunks of `chunk` steps, and a chunk in which no decision of the batch is
-        `valid` [B, T] (every episode had ended) is skipped: its logits and values are 0.
-        Differentiable; jit it at the call site.
+        Only live decisions cost: the episodes are sorted by their number of live
+        decisions and split into groups of `group` (a divisor of B; else one group);
+        each group builds its per-episode caches, then runs its decisions in time
+        chunks of `chunk` steps, stopping after the chunk holding its longest episode's
+        last live decision. Outputs at steps that no chunk ran are 0; every live
+        decision is computed. Differentiable (each chunk is rematerialised in the
+        backward pass unless `remat=False`); jit it at the call site.
         """
-        t = valid.shape[1] if valid is not None else jax.tree.leaves(observations)[0].shape[1]
-        valid = jnp.ones(observations.action_mask.shape[:2], bool) if valid is None else valid
+        t = observations.action_mask.shape[1]
+        b = observations.action_mask.shape[0]
+        valid = jnp.ones((b, t), bool) if valid is None else valid
         chunk = max(1, min(chunk, t))
+        group = group if 0 < group <= b and b % group == 0 else b
         num_chunks = -(-t // chunk)
         pad = num_chunks * chunk - t
+        views = (observations, critic_observations)
         if pad:  # repeat the last step, marked invalid
-            observations = jax.tree.map(
+            views = jax.tree.map(
                 lambda x: jnp.concatenate([x, jnp.repeat(x[:, -1:], pad, axis=1)], axis=1),
-                observations,
+                views,
             )
-            valid = jnp.concatenate([valid, jnp.zeros((valid.shape[0], pad), bool)], axis=1)
+            valid = jnp.concatenate([valid, jnp.zeros((b, pad), bool)], axis=1)
+        # Live steps of an episode: up to its last valid decision.
+        steps = jnp.max(jnp.where(valid, jnp.arange(1, t + pad + 1), 0), axis=1)  # [B]
+        order = jnp.argsort(-steps, stable=True)  # longest first
         net = self._network(matmul=True)
         variables = {"params": params}
-        caches = jax.vmap(lambda i: net.apply(variables, i, method=PolicyNetwork.encode))(instances)
 
-        def decode(cache, obs):
-            return net.apply(variables, cache, obs, method=PolicyNetwork.decode)
+        def decode(cache, views):
+            obs, critic_obs = views
+            if critic_obs is None:
+                return net.apply(variables, cache, obs, method=PolicyNetwork.decode_many)
+            return net.apply(variables, cache, obs, critic_obs, method=PolicyNetwork.decode_pair)
 
-        # [B] caches, [B, C] observations. Rematerialised in the backward pass, so a
-        # skipped chunk stores no residuals (zeros would be written for them otherwise).
-        batched = jax.checkpoint(jax.vmap(jax.vmap(decode, in_axes=(None, 0))))
+        batched = jax.vmap(decode)  # [G] caches, [G, chunk] observations
+        if remat:
+            batched = jax.checkpoint(batched)
 
-        def run(i):
-            obs = jax.tree.map(
-                lambda x: jax.lax.dynamic_slice_in_dim(x, i * chunk, chunk, 1), observations
+        def run_group(args):
+            insts, views, longest = args  # [G], [nC, G, chunk, ...], []
+            caches = jax.vmap(lambda i: net.apply(variables, i, method=PolicyNetwork.encode))(
+                insts
             )
-            live = jax.lax.dynamic_slice_in_dim(valid, i * chunk, chunk, 1)
-            shapes = jax.eval_shape(batched, caches, obs)
+            shapes = jax.eval_shape(batched, caches, jax.tree.map(lambda x: x[0], views))
 
-            def skip(caches, obs):
+            def skip(caches, part):
                 return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
-            return jax.lax.cond(jnp.any(live), batched, skip, caches, obs)
+            def run(args):
+                i, part = args
+                return jax.lax.cond(i * chunk < longest, batched, skip, caches, part)
 
-        logits, values = jax.lax.map(run, jnp.arange(num_chunks))  # [nC, B, chunk, ...]
-        logits = jnp.swapaxes(logits, 0, 1).reshape(logits.shape[1], -1, logits.shape[-1])
-        values = jnp.swapaxes(values, 0, 1).reshape(values.shape[1], -1)
-        return logits[:, :t], values[:, :t]
+            return jax.lax.map(run, (jnp.arange(num_chunks), views))  # [nC, G, chunk, ...]
+
+        def by_group(x):  # [B, ...] -> sorted [B / G, G, ...]
+            return x[order].reshape(b // group, group, *x.shape[1:])
+
+        def by_chunk(x):  # [B, T', ...] -> sorted [B / G, nC, G, chunk, ...]
+            x = by_group(x).reshape(b // group, group, num_chunks, chunk, *x.shape[2:])
+            return jnp.swapaxes(x, 1, 2)
+
+        longest = steps[order].reshape(b // group, group)[:, 0]
+        inputs = (jax.tree.map(by_group, instances), jax.tree.map(by_chunk, views), longest)
+        out = jax.lax.map(run_group, inputs)  # [B / G, nC, G, chunk, ...]
+        logits, values = jax.tree.map(
+            lambda x: jnp.swapaxes(x, 1, 2).reshape(b, num_chunks * chunk, *x.shape[4:]), out
+        )
+        inverse = jnp.argsort(order)
+        return logits[inverse, :t], values[inverse, :t]
 
     def num_params(self, params: Params) -> int:
         return sum(int(x.size) for x in jax.tree.leaves(params))

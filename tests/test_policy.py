@@ -177,6 +177,7 @@ def test_model_config_validation():
         ({"embed_dim": 0}, "embed_dim"),
         ({"embed_dim": 32, "num_heads": 3}, "num_heads"),
         ({"num_layers": 1.5}, "num_layers"),
+        ({"decoder_layers": 0}, "decoder_layers"),
         ({"ff_dim": True}, "ff_dim"),
         ({"clip": 0.0}, "clip"),
         ({"clip": float("nan")}, "clip"),
@@ -424,39 +425,56 @@ def test_cached_and_episode_paths_equal_apply(model_params):
 def test_episode_and_batch_paths_equal_apply_and_skip_ended_chunks(shared_model):
     model, params = shared_model
     env = VRPTW(ENV)
-    states, tss = batch_reset(env, jax.random.key(28), 3, K1, K2)
+    states, tss = batch_reset(env, jax.random.key(28), 4, K1, K2)
     pol = make_greedy_policy(model, params)
     _, _, traj = jax.jit(
         lambda s, t: rollout(
-            env, pol, jax.random.key(0), s, t, pol.init_carry(s), record_observations=True
+            env,
+            pol,
+            jax.random.key(0),
+            s,
+            t,
+            pol.init_carry(s),
+            record_observations=True,
+            record_full_observations=True,
         )
     )(states, tss)
-    obs, live = traj.observation, traj.valid  # [B, T, ...]
-    per_step = jax.jit(jax.vmap(jax.vmap(model.apply, in_axes=(None, 0)), in_axes=(None, 0)))(
-        params, obs
-    )
+    obs, full, live = traj.observation, traj.full_observation, traj.valid  # [B, T, ...]
+    per_step_fn = jax.jit(jax.vmap(jax.vmap(model.apply, in_axes=(None, 0)), in_axes=(None, 0)))
+    per_step, per_step_full = per_step_fn(params, obs), per_step_fn(params, full)
     episode = jax.jit(jax.vmap(model.apply_episode, in_axes=(None, 0, 0)))(
         params, states.instance, obs
     )
     chex.assert_trees_all_close(episode, per_step, rtol=1e-4, atol=1e-4)
-    # Chunks where every episode has ended are skipped (zeros); the rest are computed.
-    batch = jax.jit(model.apply_batch, static_argnames="chunk")
-    logits, values = batch(params, states.instance, obs, live, chunk=16)
-    t_end = int(jnp.max(jnp.sum(live, axis=1)))
-    first_skipped = -(-t_end // 16) * 16
-    assert first_skipped < live.shape[1]
-    assert bool(jnp.all(logits[:, first_skipped:] == 0))
-    assert bool(jnp.all(values[:, first_skipped:] == 0))
-    chex.assert_trees_all_close(
-        jax.tree.map(lambda x: x[:, :first_skipped], (logits, values)),
-        jax.tree.map(lambda x: x[:, :first_skipped], per_step),
-        rtol=1e-4,
-        atol=1e-4,
-    )
+
+    # Two groups of 2 episodes, sorted by length: each group runs its chunks up to its
+    # own longest episode; the outputs of the steps it skipped are 0.
+    chunk = 4
+    batch = jax.jit(model.apply_batch, static_argnames=("chunk", "group"))
+    logits, values = batch(params, states.instance, obs, live, chunk=chunk, group=2)
+    lengths = np.asarray(jnp.sum(live, axis=1))
+    order = np.argsort(-lengths, kind="stable")
+    ran = np.zeros(live.shape, bool)
+    for members in (order[:2], order[2:]):
+        ran[members, : -(-lengths[members].max() // chunk) * chunk] = True
+    assert not ran.all() and not ran[order[2:]].any(axis=0).all()  # groups skipped steps
+    assert bool(jnp.all(logits[~ran] == 0)) and bool(jnp.all(values[~ran] == 0))
+    np.testing.assert_allclose(logits[ran], per_step[0][ran], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(values[ran], per_step[1][ran], rtol=1e-4, atol=1e-4)
+
+    # Stage 2 in one pass: the logits of the PO view, the values of the FO view.
+    def pair(p):
+        return model.apply_batch(p, states.instance, obs, live, critic_observations=full)
+
+    logits, values = jax.jit(pair)(params)
+    live_np = np.asarray(live)
+    np.testing.assert_allclose(logits[live_np], per_step[0][live_np], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(values[live_np], per_step_full[1][live_np], rtol=1e-4, atol=1e-4)
 
     def loss(p):
-        _, v = model.apply_batch(p, states.instance, obs, live, chunk=16)
-        return jnp.sum(jnp.where(live, v, 0.0))
+        logits, values = pair(p)
+        logp = jnp.take_along_axis(jax.nn.log_softmax(logits), traj.info["slot"][..., None], -1)
+        return jnp.sum(jnp.where(live, values - logp[..., 0], 0.0))
 
     grads = jax.jit(jax.grad(loss))(params)
     chex.assert_tree_all_finite(grads)
