@@ -150,9 +150,7 @@ class PolicyModel:
 
         def run_group(args):
             insts, views, longest = args  # [G], [nC, G, chunk, ...], []
-            caches = jax.vmap(lambda i: net.apply(variables, i, method=PolicyNetwork.encode))(
-                insts
-            )
+            caches = jax.vmap(lambda i: net.apply(variables, i, method=PolicyNetwork.encode))(insts)
             shapes = jax.eval_shape(batched, caches, jax.tree.map(lambda x: x[0], views))
 
             def skip(caches, part):
