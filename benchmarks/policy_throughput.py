@@ -9,20 +9,22 @@ N=50 customers and M=10 vehicles:
   repeats, 2 n^3 / t; the best size is the peak every fraction refers to. It is measured
   first and last in the same run as the models (the better counts), since the host's
   speed drifts; the cores other processes keep busy during each phase are reported too.
-- forward, for variant (fast, transformer) x width (`ModelConfig(variant=v)`,
-  `ModelConfig.small(variant=v)`) x view (PO: k1=9, k2=20 of `EnvConfig(max_k2=20)`;
-  FO: `env.observe_full`, K2=N): the vmapped policy on a batch of observations of live
-  states (reset, then a few earliest-due-feasible steps). `fast` is timed as
+- forward, for variant (fast, transformer) x width (default `ModelConfig(variant=v)`,
+  small `ModelConfig.small(variant=v)`, and for `fast` 3-rounds
+  `ModelConfig(variant="fast", decoder_layers=3)`) x view (PO: k1=9, k2=20 of
+  `EnvConfig(max_k2=20)`; FO: `env.observe_full`, K2=N): the vmapped policy on a batch
+  of observations of live states (reset, then a few earliest-due-feasible steps). `fast` is timed as
   `apply_cached` (the rollout's per-decision cost) on caches from `init_cache` (timed
   too, once per episode), and as the uncached `apply`; `transformer` as `apply`. Each
-  batched call also runs as `lax.map` over sub-batches of 64. FLOPs per decision come
-  from `jaxvrp.cost.policy_flops` (XLA's count of one decision); GFLOP/s = FLOPs per
-  decision x decisions per second.
+  batched call also runs as `lax.map` over sub-batches of 32 (`--sub-batch`). FLOPs
+  per decision come from `jaxvrp.cost.policy_flops` (XLA's count of one decision);
+  GFLOP/s = FLOPs per decision x decisions per second.
 - training, per variant x width on the PO env: a jitted `rollout` of
   `make_sampling_policy` recording the PO and FO observations, then
   `jit(value_and_grad(loss))` of two losses through `PolicyModel.apply_batch`:
-  stage 2 = PO logits + centralized (FO) values, two passes; stage 1 = logits and
-  values both from the FO view, one pass, on a second rollout that acts on the FO view.
+  stage 2 = PO logits + centralized (FO) values in one pass (`critic_observations`),
+  plus the frozen expert's FO logits (forward only); stage 1 = logits and values both
+  from the FO view, on a second rollout that acts on the FO view.
   The loss is REINFORCE with the value as baseline plus the squared value error, summed
   over live decisions / B. `transformer` trains at a smaller batch
   (`--train-batch-transformer`, default 64): on this 2-core host one stage-2 step of
@@ -53,7 +55,7 @@ from common import SETUPS, machine_info, markdown_table, run_worker, timed, writ
 N, M = 50, 10
 K1, PO_K2 = M - 1, 20
 VARIANTS = ("fast", "transformer")
-WIDTHS = ("default", "small")
+WIDTHS = ("default", "small", "3-rounds")  # 3-rounds: default, decoder_layers=3 (fast only)
 WARM_STEPS = 12  # earliest-due-feasible steps before the forward observations are taken
 CHUNK = 16  # apply_batch's time chunk (its default)
 
@@ -67,7 +69,14 @@ def _model_config(variant: str, width: str):
 
     if width == "small":
         return ModelConfig.small(variant=variant)
+    if width == "3-rounds":
+        return ModelConfig(variant=variant, decoder_layers=3)
     return ModelConfig(variant=variant)
+
+
+def _applies(variant: str, width: str) -> bool:
+    """decoder_layers only changes `fast`."""
+    return width != "3-rounds" or variant == "fast"
 
 
 def _cost_flops(compiled) -> float | None:
@@ -262,9 +271,13 @@ def training_row(variant, width, batch, repeats, budget) -> dict:
         return go
 
     def stage2(params, instances, traj):
-        logits, _ = model.apply_batch(params, instances, traj.observation, traj.valid)
-        _, values = model.apply_batch(params, instances, traj.full_observation, traj.valid)
+        logits, values = model.apply_batch(
+            params, instances, traj.observation, traj.valid, traj.full_observation
+        )
         return _pg_loss(logits, values, traj)
+
+    def expert(params, instances, traj):  # the frozen expert's logits on the FO view
+        return model.apply_batch(params, instances, traj.full_observation, traj.valid)[0]
 
     def stage1(params, instances, traj):
         logits, values = model.apply_batch(params, instances, traj.full_observation, traj.valid)
@@ -284,6 +297,12 @@ def training_row(variant, width, batch, repeats, budget) -> dict:
         step = jax.value_and_grad(loss)
         r = bench(step, params, state.instance, traj, repeats=repeats, budget_s=budget)
         value, grads = r["out"]
+        if name == "stage2":
+            e = bench(expert, params, state.instance, traj, repeats=repeats, budget_s=budget)
+            out["expert_s"], out["expert_compile_s"] = e["best_s"], e["compile_s"]
+            extra = e["best_s"]
+        else:
+            extra = 0.0
         prefix = "rollout_po" if view == "po" else "rollout_fo"
         out.update(
             {
@@ -299,7 +318,8 @@ def training_row(variant, width, batch, repeats, budget) -> dict:
                 f"{name}_loss": float(value),
                 f"{name}_grad_norm": grad_norm(grads),
                 f"{name}_instances_per_s": batch / r["best_s"],
-                f"{name}_instances_per_s_with_rollout": batch / (roll["best_s"] + r["best_s"]),
+                f"{name}_instances_per_s_with_rollout": batch
+                / (roll["best_s"] + extra + r["best_s"]),
             }
         )
         _log(
@@ -396,7 +416,7 @@ def worker(setup: str, args) -> dict:
     _, state, observations = live_observations(args.batch)
     forward = []
     for variant in VARIANTS:
-        for width in args.widths:
+        for width in filter(lambda w: _applies(variant, w), args.widths):
             forward += forward_rows(
                 variant,
                 width,
@@ -413,7 +433,7 @@ def worker(setup: str, args) -> dict:
     training = []
     for variant in VARIANTS:
         batch = args.train_batch if variant == "fast" else args.train_batch_transformer
-        for width in args.train_widths:
+        for width in filter(lambda w: _applies(variant, w), args.train_widths):
             training.append(training_row(variant, width, batch, args.repeats, args.budget_s))
     phases["training"] = load.phase()
 
@@ -507,7 +527,8 @@ def render(results: dict, args) -> str:
         f"{WARM_STEPS} earliest-due-feasible steps). PO: k1=9, k2=20; FO: "
         "`env.observe_full`, K2=50. `apply_cached` is the rollout's per-decision cost "
         "(`fast`), after `init_cache` once per episode (its row: MFLOP and rate per "
-        "episode). `lax.map 64`: the same vmapped call over sub-batches of 64. "
+        f"episode). `lax.map {args.sub_batch}`: the same vmapped call over sub-batches of "
+        f"{args.sub_batch}. "
         "MFLOP/decision from `jaxvrp.cost.policy_flops` (XLA cost analysis of one "
         "decision); GFLOP/s = MFLOP/decision x decisions/s.\n\n"
         f"{fwd_table}\n\n" + "\n".join(_best_lines(results["forward"]))
@@ -538,6 +559,7 @@ def render(results: dict, args) -> str:
             r["rollout_fo_s"],
             r["stage1_s"],
             r["stage2_s"],
+            r["expert_s"],
             r["stage2_instances_per_s"],
             r["stage2_instances_per_s_with_rollout"],
             pair(r, "rollout_po_compile_s", "rollout_fo_compile_s"),
@@ -555,6 +577,7 @@ def render(results: dict, args) -> str:
             "rollout s (FO)",
             "stage-1 fwd+bwd s",
             "stage-2 fwd+bwd s",
+            "expert fwd s",
             "inst/s fwd+bwd (stage 2)",
             "inst/s incl. rollout (stage 2)",
             "rollout compile s (PO / FO)",
@@ -568,9 +591,11 @@ def render(results: dict, args) -> str:
         f"Rollout = jitted `rollout` of `make_sampling_policy` (scan length {scan}), from "
         "`batch_reset`; the PO rollout records PO and FO observations (for stage 2), the FO "
         "rollout acts on the FO view (for stage 1). fwd+bwd = `jit(value_and_grad(loss))` "
-        "through `apply_batch`: stage 2 = PO logits + FO values (two passes), stage 1 = FO "
-        "logits and values (one pass). inst/s incl. rollout = B / (PO rollout s + stage-2 "
-        "s). `transformer` at batch "
+        "through `apply_batch`: stage 2 = PO logits + FO (critic) values in one pass "
+        "(`critic_observations`), stage 1 = FO logits and values. expert fwd = the frozen "
+        "expert's FO logits for stage 2's divergence (`apply_batch`, no gradient). inst/s "
+        "incl. rollout = B / (PO rollout s + expert fwd s + stage-2 s): one stage-2 "
+        "iteration. `transformer` at batch "
         f"{args.train_batch_transformer}, `fast` at {args.train_batch}: per-instance "
         "rates compare, batch totals do not."
     )
@@ -597,7 +622,7 @@ def main() -> None:
     parser.add_argument("--train-batch-transformer", type=int, default=64)
     parser.add_argument("--widths", nargs="+", default=list(WIDTHS), choices=WIDTHS)
     parser.add_argument("--train-widths", nargs="+", default=list(WIDTHS), choices=WIDTHS)
-    parser.add_argument("--sub-batch", type=int, default=64, help="lax.map sub-batch size")
+    parser.add_argument("--sub-batch", type=int, default=32, help="lax.map sub-batch size")
     parser.add_argument("--peak-sizes", type=int, nargs="+", default=[2048, 4096])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--budget-s", type=float, default=6.0, help="timing budget per call")
