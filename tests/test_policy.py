@@ -191,7 +191,7 @@ def test_model_config_validation():
 
 def test_auto_variant_is_fast_on_cpu_and_defaults_match_the_field():
     cfg = ModelConfig()
-    assert (cfg.embed_dim, cfg.num_heads, cfg.num_layers) == (128, 8, 3)
+    assert (cfg.embed_dim, cfg.num_heads, cfg.num_layers, cfg.decoder_layers) == (128, 8, 3, 1)
     expected = "fast" if jax.default_backend() == "cpu" else "transformer"
     assert cfg.resolved().variant == expected
     assert PolicyModel.create(cfg, ENV).model_config.variant == expected
