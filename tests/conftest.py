@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import os
+
+# The suite runs in two pytest-xdist workers (pyproject addopts): on a GPU, two processes
+# that each preallocate most of its memory would not fit.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
 import jax.numpy as jnp
 import pytest
 
