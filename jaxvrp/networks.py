@@ -349,7 +349,8 @@ def _same_vehicle_slots(a: tuple, b: tuple) -> tuple[tuple, tuple]:
 class EpisodeCache:
     """What `fast` computes once per episode, in node order (customer j at row j-1)."""
 
-    actor: tuple[jax.Array, ...]  # 2L+1 x [H, D/H, N] float32: keys, values, pointer keys
+    # 2L+1 x [H, D/H, N] float32, L = decoder_layers: keys, values, pointer keys
+    actor: tuple[jax.Array, ...]
     critic: tuple[jax.Array, ...] | None  # 2L x [H, D/H, N] (share_value=False), else None
     customer_xy: jax.Array  # [N, 2] float32, km
     ready: jax.Array  # [N] float32, minutes
