@@ -445,15 +445,14 @@ class PolicyNetwork(nn.Module):
         if self.critic is not None:
             cust, depot, _ = self.actor.decode(cache.actor, *actor_in)
             _, _, ctx = self.critic.decode(cache.critic, *critic_in)
-            return self._logits(cust, depot, obs, obs.customer_nodes), jax.vmap(self.value_head)(
-                ctx
-            )
-        actor_in, critic_in = _same_vehicle_slots(actor_in, critic_in)
-        both = jax.tree.map(lambda a, c: jnp.concatenate([a, c]), actor_in, critic_in)
-        cust, depot, ctx = self.actor.decode(cache.actor, *both)
-        t = obs.action_mask.shape[0]
-        logits = self._logits(cust[:t], depot[:t], obs, obs.customer_nodes)
-        return logits, jax.vmap(self.value_head)(ctx[t:])
+        else:  # one trunk pass over both views; the critic rows' pointer goes unused
+            actor_in, critic_in = _same_vehicle_slots(actor_in, critic_in)
+            both = jax.tree.map(lambda a, c: jnp.concatenate([a, c]), actor_in, critic_in)
+            cust, depot, ctx = self.actor.decode(cache.actor, *both)
+            t = obs.action_mask.shape[0]
+            cust, depot, ctx = cust[:t], depot[:t], ctx[t:]
+        logits = self._logits(cust, depot, obs, obs.customer_nodes)
+        return logits, jax.vmap(self.value_head)(ctx)
 
     def _node_inputs(self, cache: EpisodeCache, obs: Observation) -> tuple[jax.Array, ...]:
         """The inputs of `FastTrunk.decode` for T observations [T, ...], candidates in

@@ -70,6 +70,15 @@ def mid_episode(env: VRPTW, seed: int, k1: int = K1, k2: int = K2, steps: int = 
     return advance(state, ts, steps)
 
 
+def model_rollout(env, policy, seed, states, timesteps, **record):
+    """The jitted `rollout` of a model policy from a batch, its cache as the carry."""
+
+    def run(s, t):
+        return rollout(env, policy, jax.random.key(seed), s, t, policy.init_carry(s), **record)
+
+    return jax.jit(run)(states, timesteps)[2]
+
+
 @functools.cache
 def jitted(model):
     return jax.jit(model.apply), jax.jit(model.init_cache), jax.jit(model.apply_cached)
@@ -427,18 +436,9 @@ def test_episode_and_batch_paths_equal_apply_and_skip_ended_chunks(shared_model)
     env = VRPTW(ENV)
     states, tss = batch_reset(env, jax.random.key(28), 4, K1, K2)
     pol = make_greedy_policy(model, params)
-    _, _, traj = jax.jit(
-        lambda s, t: rollout(
-            env,
-            pol,
-            jax.random.key(0),
-            s,
-            t,
-            pol.init_carry(s),
-            record_observations=True,
-            record_full_observations=True,
-        )
-    )(states, tss)
+    traj = model_rollout(
+        env, pol, 0, states, tss, record_observations=True, record_full_observations=True
+    )
     obs, full, live = traj.observation, traj.full_observation, traj.valid  # [B, T, ...]
     per_step_fn = jax.jit(jax.vmap(jax.vmap(model.apply, in_axes=(None, 0)), in_axes=(None, 0)))
     per_step, per_step_full = per_step_fn(params, obs), per_step_fn(params, full)
@@ -515,11 +515,7 @@ def test_greedy_rollout_takes_the_argmax_and_fo_view_sees_every_customer(shared_
         k1, k2 = (K1, K2) if view == "po" else (cfg.num_vehicles - 1, cfg.num_customers)
         states, tss = batch_reset(env, jax.random.key(31), 8, k1, k2)
         pol = make_greedy_policy(m, params, view=view)
-        _, _, traj = jax.jit(
-            lambda s, t, pol=pol, env=env: rollout(
-                env, pol, jax.random.key(0), s, t, pol.init_carry(s)
-            )
-        )(states, tss)
+        traj = model_rollout(env, pol, 0, states, tss)
         logits, slot = traj.info["logits"], traj.info["slot"]
         chex.assert_shape(logits, (8, cfg.max_steps, 1 + width))
         live = traj.valid
@@ -543,9 +539,7 @@ def test_sampling_rollout_only_takes_valid_actions(shared_model):
     env = VRPTW(ENV)
     states, tss = batch_reset(env, jax.random.key(32), 16, K1, K2)
     pol = make_sampling_policy(model, params)
-    _, _, traj = jax.jit(
-        lambda s, t: rollout(env, pol, jax.random.key(1), s, t, pol.init_carry(s))
-    )(states, tss)
+    traj = model_rollout(env, pol, 1, states, tss)
     assert not bool(jnp.any(traj.invalid_action))
     logp = jnp.take_along_axis(
         jax.nn.log_softmax(traj.info["logits"]), traj.info["slot"][..., None], -1
