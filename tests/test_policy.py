@@ -494,6 +494,16 @@ def test_unshared_critic_has_its_own_trunk():
     )(params)
     assert all(bool(jnp.all(g == 0)) for g in jax.tree.leaves(g_value["actor"]))
     assert all(bool(jnp.all(g == 0)) for g in jax.tree.leaves(g_logit["critic"]))
+    # Stage 2 in one pass with the critic's own trunk: PO logits, the critic's FO value.
+    instances = jax.tree.map(lambda x: x[None], state.instance)  # B = 1, T = 1
+    po, fo = jax.tree.map(lambda x: x[None, None], (ts.observation, obs))
+
+    def pair(p):
+        return model.apply_batch(p, instances, po, critic_observations=fo)
+
+    logits, values = jax.jit(pair)(params)
+    np.testing.assert_allclose(logits[0, 0], model.apply(params, ts.observation)[0], atol=1e-4)
+    np.testing.assert_allclose(values[0, 0], model.apply(params, obs)[1], atol=1e-4)
     shared = PolicyModel.create(ModelConfig.small(variant="fast"), ENV)
     p_shared = shared.init(jax.random.key(29))
     assert set(p_shared) == {"actor", "value_head"}
