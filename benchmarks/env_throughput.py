@@ -132,7 +132,7 @@ def reference_baseline(n: int, m: int, k2: int, seconds: float) -> dict:
     import numpy as np
 
     from jaxvrp import VRPTW, EnvConfig
-    from jaxvrp.reference import ReferenceEnv
+    from jaxvrp.env.reference import ReferenceEnv
 
     config = EnvConfig(num_customers=n, num_vehicles=m, max_k2=k2)
     env = VRPTW(config)

@@ -1,14 +1,16 @@
 """jaxvrp: multi-vehicle routing with time windows under restricted observability, in JAX."""
 
-from jaxvrp.config import EnvConfig, ModelConfig
-from jaxvrp.constants import DEPOT, EXPIRED, HIDDEN, LATE, PENDING, SERVED, STATUS_NAMES
-from jaxvrp.env import VRPTW
-from jaxvrp.heuristics import (
+from jaxvrp.env.config import EnvConfig, ModelConfig
+from jaxvrp.env.constants import DEPOT, EXPIRED, HIDDEN, LATE, PENDING, SERVED, STATUS_NAMES
+from jaxvrp.env.dynamics import VRPTW
+from jaxvrp.env.heuristics import (
     heuristic_policies,
     make_earliest_due_feasible,
     make_nearest_feasible,
     random_policy,
 )
+from jaxvrp.env.rollout import Policy, Trajectory, batch_reset, rollout
+from jaxvrp.env.types import Instance, Observation, State, TimeStep
 from jaxvrp.policy import (
     ModelPolicy,
     PolicyModel,
@@ -16,8 +18,6 @@ from jaxvrp.policy import (
     make_policy,
     make_sampling_policy,
 )
-from jaxvrp.rollout import Policy, Trajectory, batch_reset, rollout
-from jaxvrp.types import Instance, Observation, State, TimeStep
 
 __version__ = "0.1.0"
 

@@ -13,8 +13,8 @@ from typing import Any
 
 import jax
 
-from jaxvrp.config import EnvConfig
-from jaxvrp.env import VRPTW
+from jaxvrp.env.config import EnvConfig
+from jaxvrp.env.dynamics import VRPTW
 
 
 def xla_flops(fn, *args) -> float:

@@ -21,9 +21,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxvrp.config import EnvConfig
-from jaxvrp.observation import squared_norm
-from jaxvrp.types import Instance, Observation
+from jaxvrp.env.config import EnvConfig
+from jaxvrp.env.observation import squared_norm
+from jaxvrp.env.types import Instance, Observation
 
 NUM_SELF = 6  # (x, y, t) of the vehicle, (dx, dy, dist) of the depot
 NUM_DEPOT = 3

@@ -29,9 +29,9 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxvrp import features as feats
-from jaxvrp.config import ModelConfig
+from jaxvrp.env.config import ModelConfig
+from jaxvrp.env.types import Instance, Observation
 from jaxvrp.features import NUM_DEPOT, NUM_DYNAMIC, NUM_VEHICLE, Scales
-from jaxvrp.types import Instance, Observation
 
 
 def masked_fill(x: jax.Array, mask: jax.Array) -> jax.Array:

@@ -23,11 +23,11 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from jaxvrp.config import EnvConfig, ModelConfig
-from jaxvrp.env import VRPTW
+from jaxvrp.env.config import EnvConfig, ModelConfig
+from jaxvrp.env.dynamics import VRPTW
+from jaxvrp.env.types import Instance, Observation, State, TimeStep
 from jaxvrp.features import Scales
 from jaxvrp.networks import EpisodeCache, PolicyNetwork
-from jaxvrp.types import Instance, Observation, State, TimeStep
 
 Params = Any  # a plain nested dict of float32 arrays
 
@@ -217,7 +217,7 @@ def greedy_slot(logits: jax.Array) -> jax.Array:
 
 @dataclasses.dataclass(frozen=True)
 class ModelPolicy:
-    """A `jaxvrp.rollout` policy driven by a `PolicyModel`.
+    """A `jaxvrp.env.rollout` policy driven by a `PolicyModel`.
 
     `view="po"` reads `timestep.observation` only (the PO policy); `view="fo"` reads
     `env.observe_full(state)` (the FO expert). `greedy` takes the argmax instead of a

@@ -82,7 +82,7 @@ def main() -> None:
         print(f"{r['policy']:<24}" + "".join(f"{c:>16}" for c in cells))
 
     try:
-        from jaxvrp.viewer import save_episode_png, take_instance
+        from jaxvrp.env.viewer import save_episode_png, take_instance
     except ImportError:
         print("\n(no picture: pip install 'jaxvrp[plot]' for matplotlib)")
         return

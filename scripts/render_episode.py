@@ -13,12 +13,12 @@ import argparse
 import jax
 import numpy as np
 
-from jaxvrp.config import EnvConfig
-from jaxvrp.constants import LATE, SERVED
-from jaxvrp.env import VRPTW
-from jaxvrp.heuristics import heuristic_policies
-from jaxvrp.rollout import batch_reset, rollout
-from jaxvrp.viewer import save_episode_png, take_instance
+from jaxvrp.env.config import EnvConfig
+from jaxvrp.env.constants import LATE, SERVED
+from jaxvrp.env.dynamics import VRPTW
+from jaxvrp.env.heuristics import heuristic_policies
+from jaxvrp.env.rollout import batch_reset, rollout
+from jaxvrp.env.viewer import save_episode_png, take_instance
 
 POLICIES = ("random", "nearest_feasible", "earliest_due_feasible")
 

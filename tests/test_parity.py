@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from jaxvrp import VRPTW, EnvConfig, Instance
-from jaxvrp.reference import ReferenceEnv
+from jaxvrp.env.reference import ReferenceEnv
 
 FLOAT_STATE = dict(rtol=1e-5, atol=0.0)
 FLOAT_OBS = dict(rtol=1e-5, atol=1e-4)

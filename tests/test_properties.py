@@ -1,6 +1,6 @@
 """Property tests (hypothesis) of the environment's invariants over random episodes.
 
-Every example runs a small batch of episodes through `jaxvrp.rollout.rollout` with a
+Every example runs a small batch of episodes through `jaxvrp.env.rollout.rollout` with a
 probing policy: mostly `jaxvrp.random_policy`, sometimes the depot, sometimes a node
 outside the action mask (a customer outside the view, -1, N+1, N+5). At each decision
 the policy also steps the same state with the depot and records the result, to compare

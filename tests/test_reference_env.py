@@ -17,8 +17,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxvrp.config import EnvConfig
-from jaxvrp.reference import EXPIRED, HIDDEN, LATE, PENDING, SERVED, ReferenceEnv
+from jaxvrp.env.config import EnvConfig
+from jaxvrp.env.reference import EXPIRED, HIDDEN, LATE, PENDING, SERVED, ReferenceEnv
 
 
 def make_instance(
@@ -454,11 +454,11 @@ def test_observation_shapes_follow_buffers():
 
 def test_reference_does_not_import_jax():
     # Loaded from its file alone (the package's __init__ may import jax itself).
-    import jaxvrp.reference
+    import jaxvrp.env.reference
 
     code = (
         "import importlib.util, sys\n"
-        f"spec = importlib.util.spec_from_file_location('ref', {jaxvrp.reference.__file__!r})\n"
+        f"spec = importlib.util.spec_from_file_location('ref', {jaxvrp.env.reference.__file__!r})\n"
         "mod = importlib.util.module_from_spec(spec)\n"
         "spec.loader.exec_module(mod)\n"
         "assert 'jax' not in sys.modules, 'jax imported'\n"

@@ -18,7 +18,7 @@ from jaxvrp import (
     random_policy,
     rollout,
 )
-from jaxvrp.heuristics import slot_to_node
+from jaxvrp.env.heuristics import slot_to_node
 
 CONFIG = EnvConfig(num_customers=10, num_vehicles=3, dynamic_ratio=0.3)
 ENV = VRPTW(CONFIG)

@@ -8,13 +8,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxvrp.config import EnvConfig
-from jaxvrp.constants import EXPIRED, LATE, SERVED
-from jaxvrp.env import VRPTW
-from jaxvrp.heuristics import heuristic_policies
-from jaxvrp.rollout import batch_reset, rollout
-from jaxvrp.types import Instance
-from jaxvrp.viewer import (
+from jaxvrp.env.config import EnvConfig
+from jaxvrp.env.constants import EXPIRED, LATE, SERVED
+from jaxvrp.env.dynamics import VRPTW
+from jaxvrp.env.heuristics import heuristic_policies
+from jaxvrp.env.rollout import batch_reset, rollout
+from jaxvrp.env.types import Instance
+from jaxvrp.env.viewer import (
     episode_schedule,
     render_episode,
     save_episode_png,

@@ -11,8 +11,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxvrp.constants import PENDING
-from jaxvrp.types import Instance, Observation, State
+from jaxvrp.env.constants import PENDING
+from jaxvrp.env.types import Instance, Observation, State
 
 
 def node_position(instance: Instance, node: jax.Array) -> jax.Array:

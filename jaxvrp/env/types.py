@@ -38,7 +38,7 @@ class State:
     vehicle_node: jax.Array  # [M] int32: node each vehicle is at or committed to
     vehicle_avail: jax.Array  # [M] float32, minutes: when each vehicle is next free
     vehicle_done: jax.Array  # [M] bool: the vehicle takes no more decisions
-    status: jax.Array  # [N] int32: customer status codes (jaxvrp.constants)
+    status: jax.Array  # [N] int32: customer status codes (jaxvrp.env.constants)
     k1: jax.Array  # [] int32: number of other vehicles observed, 0 <= k1 <= K1
     k2: jax.Array  # [] int32: number of customers observed, 1 <= k2 <= K2
     total_reward: jax.Array  # [] float32: sum of every reward so far (init's included)

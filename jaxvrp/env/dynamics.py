@@ -6,11 +6,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxvrp.config import EnvConfig
-from jaxvrp.constants import DEPOT, EXPIRED, HIDDEN, LATE, PENDING, SERVED
-from jaxvrp.generator import generate_instance
-from jaxvrp.observation import build_observation, node_position, squared_norm
-from jaxvrp.types import Instance, Observation, State, TimeStep
+from jaxvrp.env.config import EnvConfig
+from jaxvrp.env.constants import DEPOT, EXPIRED, HIDDEN, LATE, PENDING, SERVED
+from jaxvrp.env.generator import generate_instance
+from jaxvrp.env.observation import build_observation, node_position, squared_norm
+from jaxvrp.env.types import Instance, Observation, State, TimeStep
 
 
 class VRPTW:
@@ -21,7 +21,7 @@ class VRPTW:
     that becomes free (discrete-event simulation). Single-instance and pure: `jax.vmap`
     `init`/`step` for batches.
 
-    - Observation (`jaxvrp.types.Observation`): the acting vehicle's position and the
+    - Observation (`jaxvrp.env.types.Observation`): the acting vehicle's position and the
       clock, the depot, its k2 nearest PENDING customers [K2, 8] and k1 nearest other
       vehicles [K1, 5], nearest first, with `customer_nodes [K2]`, `vehicle_ids [K1]`,
       their masks and `action_mask [1+K2]` (slot 0 = depot, always valid). The fully

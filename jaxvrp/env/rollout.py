@@ -7,8 +7,8 @@ from typing import Any, NamedTuple, Protocol
 import jax
 import jax.numpy as jnp
 
-from jaxvrp.env import VRPTW
-from jaxvrp.types import Observation, State, TimeStep
+from jaxvrp.env.dynamics import VRPTW
+from jaxvrp.env.types import Observation, State, TimeStep
 
 
 class Policy(Protocol):

@@ -11,8 +11,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from jaxvrp.config import EnvConfig
-from jaxvrp.types import Observation, State, TimeStep
+from jaxvrp.env.config import EnvConfig
+from jaxvrp.env.types import Observation, State, TimeStep
 
 # Column indices in Observation.customer_features.
 _DIST, _DUE_REL = 2, 4

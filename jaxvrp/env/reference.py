@@ -22,10 +22,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-if TYPE_CHECKING:  # type hints only: importing jaxvrp.config at run time is not needed
-    from jaxvrp.config import EnvConfig
+if TYPE_CHECKING:  # type hints only: importing jaxvrp.env.config at run time is not needed
+    from jaxvrp.env.config import EnvConfig
 
-# Customer status codes, the same values as `jaxvrp.constants`, defined here so that this
+# Customer status codes, the same values as `jaxvrp.env.constants`, defined here so that this
 # module never imports the package (whose `__init__` may import jax).
 HIDDEN = 0
 PENDING = 1

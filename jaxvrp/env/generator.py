@@ -5,8 +5,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxvrp.config import EnvConfig
-from jaxvrp.types import Instance
+from jaxvrp.env.config import EnvConfig
+from jaxvrp.env.types import Instance
 
 
 def generate_instance(config: EnvConfig, key: jax.Array) -> Instance:

@@ -22,12 +22,12 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import jax
 import numpy as np
 
-from jaxvrp.constants import EXPIRED, LATE, SERVED
+from jaxvrp.env.constants import EXPIRED, LATE, SERVED
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from jaxvrp.config import EnvConfig
+    from jaxvrp.env.config import EnvConfig
 
 # Outcomes of a decision (`Leg.outcome`).
 OUTCOME_SERVED = "served"  # to a customer, arrival <= due: travel, wait for ready, service
@@ -485,7 +485,7 @@ def _require_matplotlib():
         from matplotlib.lines import Line2D
         from matplotlib.patches import Patch
     except ImportError as err:  # pragma: no cover - depends on the environment
-        raise ImportError("jaxvrp.viewer needs matplotlib: pip install jaxvrp[plot]") from err
+        raise ImportError("jaxvrp.env.viewer needs matplotlib: pip install jaxvrp[plot]") from err
     return Figure, (Line2D, Patch)
 
 

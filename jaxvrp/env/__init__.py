@@ -1,0 +1,42 @@
+"""The environment: instances, the discrete-event dynamics, the k-nearest observation, the
+shared rollout, hand-written policies, the NumPy reference and the viewer.
+
+Nothing here imports the policy or training code (the import direction is env <- policy
+<- train).
+"""
+
+from jaxvrp.env.config import EnvConfig
+from jaxvrp.env.constants import DEPOT, EXPIRED, HIDDEN, LATE, PENDING, SERVED, STATUS_NAMES
+from jaxvrp.env.dynamics import VRPTW
+from jaxvrp.env.heuristics import (
+    heuristic_policies,
+    make_earliest_due_feasible,
+    make_nearest_feasible,
+    random_policy,
+)
+from jaxvrp.env.rollout import Policy, Trajectory, batch_reset, rollout
+from jaxvrp.env.types import Instance, Observation, State, TimeStep
+
+__all__ = [
+    "DEPOT",
+    "EXPIRED",
+    "HIDDEN",
+    "LATE",
+    "PENDING",
+    "SERVED",
+    "STATUS_NAMES",
+    "VRPTW",
+    "EnvConfig",
+    "Instance",
+    "Observation",
+    "Policy",
+    "State",
+    "TimeStep",
+    "Trajectory",
+    "batch_reset",
+    "heuristic_policies",
+    "make_earliest_due_feasible",
+    "make_nearest_feasible",
+    "random_policy",
+    "rollout",
+]
