@@ -17,7 +17,7 @@ N=50 customers and M=10 vehicles:
   `apply_cached` (the rollout's per-decision cost) on caches from `init_cache` (timed
   too, once per episode), and as the uncached `apply`; `transformer` as `apply`. Each
   batched call also runs as `lax.map` over sub-batches of 32 (`--sub-batch`). FLOPs
-  per decision come from `jaxvrp.cost.policy_flops` (XLA's count of one decision);
+  per decision come from `jaxvrp.policy.cost.policy_flops` (XLA's count of one decision);
   GFLOP/s = FLOPs per decision x decisions per second.
 - training, per variant x width on the PO env: a jitted `rollout` of
   `make_sampling_policy` recording the PO and FO observations, then
@@ -164,7 +164,7 @@ def forward_rows(variant, width, state, observations, batch, sub, repeats, budge
     import jax
 
     from jaxvrp import EnvConfig, PolicyModel
-    from jaxvrp.cost import policy_flops
+    from jaxvrp.policy.cost import policy_flops
 
     model = PolicyModel.create(_model_config(variant, width), EnvConfig(max_k2=PO_K2))
     params = model.init(jax.random.key(1))
@@ -341,7 +341,7 @@ def sampling(batch: int, repeats: int) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from jaxvrp.policy import sample_slot
+    from jaxvrp.policy.model import sample_slot
 
     slots, steps, inner = N + 1, 64, 200
     k_logits, k_mask, k_draw = jax.random.split(jax.random.key(4), 3)
@@ -529,7 +529,7 @@ def render(results: dict, args) -> str:
         "(`fast`), after `init_cache` once per episode (its row: MFLOP and rate per "
         f"episode). `lax.map {args.sub_batch}`: the same vmapped call over sub-batches of "
         f"{args.sub_batch}. "
-        "MFLOP/decision from `jaxvrp.cost.policy_flops` (XLA cost analysis of one "
+        "MFLOP/decision from `jaxvrp.policy.cost.policy_flops` (XLA cost analysis of one "
         "decision); GFLOP/s = MFLOP/decision x decisions/s.\n\n"
         f"{fwd_table}\n\n" + "\n".join(_best_lines(results["forward"]))
     )

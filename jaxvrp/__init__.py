@@ -1,6 +1,6 @@
 """jaxvrp: multi-vehicle routing with time windows under restricted observability, in JAX."""
 
-from jaxvrp.env.config import EnvConfig, ModelConfig
+from jaxvrp.env.config import EnvConfig
 from jaxvrp.env.constants import DEPOT, EXPIRED, HIDDEN, LATE, PENDING, SERVED, STATUS_NAMES
 from jaxvrp.env.dynamics import VRPTW
 from jaxvrp.env.heuristics import (
@@ -11,7 +11,8 @@ from jaxvrp.env.heuristics import (
 )
 from jaxvrp.env.rollout import Policy, Trajectory, batch_reset, rollout
 from jaxvrp.env.types import Instance, Observation, State, TimeStep
-from jaxvrp.policy import (
+from jaxvrp.policy.config import ModelConfig
+from jaxvrp.policy.model import (
     ModelPolicy,
     PolicyModel,
     make_greedy_policy,

@@ -24,8 +24,8 @@ from jaxvrp import (
     make_sampling_policy,
     rollout,
 )
-from jaxvrp.cost import policy_flops, xla_flops
-from jaxvrp.policy import ModelPolicy, sample_slot, slot_nodes
+from jaxvrp.policy.cost import policy_flops, xla_flops
+from jaxvrp.policy.model import ModelPolicy, sample_slot, slot_nodes
 
 ENV = EnvConfig(num_customers=12, num_vehicles=4, max_k1=2, max_k2=6, dynamic_ratio=0.5)
 K1, K2 = 2, 4  # the PO view used below: fewer than the buffers, so some slots are padding

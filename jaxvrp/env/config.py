@@ -60,47 +60,47 @@ class EnvConfig:
 
     def __post_init__(self) -> None:
         n, m = self.num_customers, self.num_vehicles
-        _check(_int(n) and n >= 1, "num_customers", "an int >= 1", n)
-        _check(_int(m) and m >= 1, "num_vehicles", "an int >= 1", m)
+        _check(is_int(n) and n >= 1, "num_customers", "an int >= 1", n)
+        _check(is_int(m) and m >= 1, "num_vehicles", "an int >= 1", m)
         for name in ("horizon", "mean_speed"):
             v = getattr(self, name)
-            _check(_finite(v) and v > 0, name, "a finite number > 0", v)
+            _check(is_finite(v) and v > 0, name, "a finite number > 0", v)
         for name in ("speed_std", "price", "penalty"):
             v = getattr(self, name)
-            _check(_finite(v) and v >= 0, name, "a finite number >= 0", v)
+            _check(is_finite(v) and v >= 0, name, "a finite number >= 0", v)
         r = self.min_speed_ratio
-        _check(_finite(r) and 0 < r <= 1, "min_speed_ratio", "in (0, 1]", r)
+        _check(is_finite(r) and 0 < r <= 1, "min_speed_ratio", "in (0, 1]", r)
         g = self.grid_size
-        _check(_int(g) and g >= 1, "grid_size", "an int >= 1", g)
+        _check(is_int(g) and g >= 1, "grid_size", "an int >= 1", g)
         for name in ("service_range", "window_range"):
             lo_hi = getattr(self, name)
             ok = (
                 isinstance(lo_hi, tuple)
                 and len(lo_hi) == 2
-                and all(_int(x) for x in lo_hi)
+                and all(is_int(x) for x in lo_hi)
                 and 0 <= lo_hi[0] <= lo_hi[1]
             )
             _check(ok, name, "a pair of ints (lo, hi) with 0 <= lo <= hi", lo_hi)
         p = self.p_tw_choices
-        ok = isinstance(p, tuple) and len(p) >= 1 and all(_finite(x) and 0 <= x <= 1 for x in p)
+        ok = isinstance(p, tuple) and len(p) >= 1 and all(is_finite(x) and 0 <= x <= 1 for x in p)
         _check(ok, "p_tw_choices", "a non-empty tuple of probabilities in [0, 1]", p)
         d = self.dynamic_ratio
-        _check(_finite(d) and 0 <= d <= 1, "dynamic_ratio", "in [0, 1]", d)
+        _check(is_finite(d) and 0 <= d <= 1, "dynamic_ratio", "in [0, 1]", d)
         f = self.speed_factors
         if f is not None:
-            ok = isinstance(f, tuple) and len(f) == m and all(_finite(x) and x > 0 for x in f)
+            ok = isinstance(f, tuple) and len(f) == m and all(is_finite(x) and x > 0 for x in f)
             _check(ok, "speed_factors", f"None or a tuple of {m} numbers > 0", f)
         k1 = self.max_k1
         if k1 is not None:
             _check(
-                _int(k1) and 0 <= k1 <= m - 1,
+                is_int(k1) and 0 <= k1 <= m - 1,
                 "max_k1",
                 f"None or an int in [0, {m - 1}]",
                 k1,
             )
         k2 = self.max_k2
         if k2 is not None:
-            _check(_int(k2) and 1 <= k2 <= n, "max_k2", f"None or an int in [1, {n}]", k2)
+            _check(is_int(k2) and 1 <= k2 <= n, "max_k2", f"None or an int in [1, {n}]", k2)
 
     @property
     def num_nodes(self) -> int:
@@ -136,76 +136,11 @@ class EnvConfig:
         return self.speed_factors if self.speed_factors is not None else (1.0,) * self.num_vehicles
 
 
-def _int(x: object) -> bool:
+def is_int(x: object) -> bool:
+    """A Python int that is not a bool."""
     return isinstance(x, int) and not isinstance(x, bool)
 
 
-def _finite(x: object) -> bool:
+def is_finite(x: object) -> bool:
+    """A finite Python int or float that is not a bool."""
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-
-
-VARIANTS = ("fast", "transformer")
-
-
-def _check_model(ok: bool, field: str, allowed: str, value: object) -> None:
-    if not ok:
-        raise ValueError(f"ModelConfig.{field} must be {allowed}; got {value!r}")
-
-
-@dataclasses.dataclass(frozen=True)
-class ModelConfig:
-    """Static settings of the policy / critic network (SPEC section 4), passed whole.
-
-    Attributes:
-      variant: "transformer" (masked self-attention over the observed token set at every
-        decision), "fast" (per-customer embeddings once per episode, then masked k-NN
-        cross-attention from the acting vehicle), or "auto": "transformer" on a GPU/TPU
-        backend, "fast" on CPU (resolved by `make_policy`; `resolved()` does it here).
-      embed_dim: width D of every token / query embedding.
-      num_heads: attention heads; must divide `embed_dim`.
-      num_layers: transformer layers ("transformer"); per-customer encoder blocks, run
-        once per episode ("fast", no mixing across customers).
-      decoder_layers: "fast" only: masked cross-attention rounds per decision (the
-        attention model's decoder has one glimpse, the default).
-      ff_dim: hidden width of the feed-forward blocks.
-      clip: C of the pointer head, logits = C tanh(compatibility).
-      share_value: the value head shares the trunk with the policy head (the paper's
-        shared-parameter loss); False gives the critic a trunk of its own.
-    """
-
-    variant: str = "auto"
-    embed_dim: int = 128
-    num_heads: int = 8
-    num_layers: int = 3
-    decoder_layers: int = 1
-    ff_dim: int = 512
-    clip: float = 10.0
-    share_value: bool = True
-
-    def __post_init__(self) -> None:
-        v = self.variant
-        _check_model(v in (*VARIANTS, "auto"), "variant", f"one of {(*VARIANTS, 'auto')}", v)
-        for name in ("embed_dim", "num_heads", "num_layers", "decoder_layers", "ff_dim"):
-            x = getattr(self, name)
-            _check_model(_int(x) and x >= 1, name, "an int >= 1", x)
-        d, h = self.embed_dim, self.num_heads
-        _check_model(d % h == 0, "num_heads", f"a divisor of embed_dim={d}", h)
-        c = self.clip
-        _check_model(_finite(c) and c > 0, "clip", "a finite number > 0", c)
-        s = self.share_value
-        _check_model(isinstance(s, bool), "share_value", "a bool", s)
-
-    @classmethod
-    def small(cls, **overrides) -> ModelConfig:
-        """A narrow config for CPU quickstarts and tests (width 32, 4 heads, 2 layers)."""
-        fields = {"embed_dim": 32, "num_heads": 4, "num_layers": 2, "ff_dim": 64}
-        return cls(**{**fields, **overrides})
-
-    def resolved(self) -> ModelConfig:
-        """This config with "auto" replaced by the variant for the default JAX backend."""
-        if self.variant != "auto":
-            return self
-        import jax
-
-        variant = "fast" if jax.default_backend() == "cpu" else "transformer"
-        return dataclasses.replace(self, variant=variant)

@@ -23,11 +23,12 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from jaxvrp.env.config import EnvConfig, ModelConfig
+from jaxvrp.env.config import EnvConfig
 from jaxvrp.env.dynamics import VRPTW
 from jaxvrp.env.types import Instance, Observation, State, TimeStep
-from jaxvrp.features import Scales
-from jaxvrp.networks import EpisodeCache, PolicyNetwork
+from jaxvrp.policy.config import ModelConfig
+from jaxvrp.policy.features import Scales
+from jaxvrp.policy.networks import EpisodeCache, PolicyNetwork
 
 Params = Any  # a plain nested dict of float32 arrays
 

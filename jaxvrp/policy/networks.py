@@ -1,7 +1,7 @@
 """Flax (Linen) networks of the policy and critic (SPEC section 4).
 
 Single-observation modules: `jax.vmap` them for batches. Both variants read only what
-`jaxvrp.features` builds from the acting vehicle's observation, and mask every slot the
+`jaxvrp.policy.features` builds from the acting vehicle's observation, and mask every slot the
 observation leaves empty with `finfo.min` before a softmax, so an empty slot weighs
 exactly 0 and nothing it holds can reach the output.
 
@@ -28,10 +28,10 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxvrp import features as feats
-from jaxvrp.env.config import ModelConfig
 from jaxvrp.env.types import Instance, Observation
-from jaxvrp.features import NUM_DEPOT, NUM_DYNAMIC, NUM_VEHICLE, Scales
+from jaxvrp.policy import features as feats
+from jaxvrp.policy.config import ModelConfig
+from jaxvrp.policy.features import NUM_DEPOT, NUM_DYNAMIC, NUM_VEHICLE, Scales
 
 
 def masked_fill(x: jax.Array, mask: jax.Array) -> jax.Array:

@@ -1,0 +1,23 @@
+"""The policy: network inputs (features), the Flax networks of both variants, the model
+as pure functions of its parameters, rollout policies, and its compute cost.
+
+Imports the environment, never the training code (env <- policy <- train).
+"""
+
+from jaxvrp.policy.config import ModelConfig
+from jaxvrp.policy.model import (
+    ModelPolicy,
+    PolicyModel,
+    make_greedy_policy,
+    make_policy,
+    make_sampling_policy,
+)
+
+__all__ = [
+    "ModelConfig",
+    "ModelPolicy",
+    "PolicyModel",
+    "make_greedy_policy",
+    "make_policy",
+    "make_sampling_policy",
+]
