@@ -19,6 +19,7 @@ from jaxvrp.policy.model import (
     make_policy,
     make_sampling_policy,
 )
+from jaxvrp.train import TrainConfig, load_policy, make_train
 
 __version__ = "0.1.0"
 
@@ -40,14 +41,17 @@ __all__ = [
     "PolicyModel",
     "State",
     "TimeStep",
+    "TrainConfig",
     "Trajectory",
     "batch_reset",
     "heuristic_policies",
+    "load_policy",
     "make_earliest_due_feasible",
     "make_greedy_policy",
     "make_nearest_feasible",
     "make_policy",
     "make_sampling_policy",
+    "make_train",
     "random_policy",
     "rollout",
 ]

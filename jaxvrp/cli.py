@@ -1,0 +1,224 @@
+"""The `jaxvrp` command line: `jaxvrp train ...` and `jaxvrp plot ...`.
+
+Every field of `TrainConfig` is an option (`--learning-rate 3e-4`), and so is every field
+of its `EnvConfig` (`--env.num-customers 20`) and `ModelConfig` (`--model.embed-dim 64`);
+`--help` on each command lists them all. Bad values stop with a one-line message before
+anything is computed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import types
+import typing
+from pathlib import Path
+
+# Options handled by name rather than generated from the config fields.
+_SPECIAL = {"stage", "env", "model", "k1_range", "k2_range", "iterations", "seed"}
+
+
+def _is_optional(hint) -> bool:
+    return isinstance(hint, types.UnionType) and type(None) in typing.get_args(hint)
+
+
+def _base(hint):
+    if _is_optional(hint):
+        return next(a for a in typing.get_args(hint) if a is not type(None))
+    return hint
+
+
+def _parser_for(hint):
+    """(argparse kwargs, converter of the parsed strings) for a field's type."""
+    optional, base = _is_optional(hint), _base(hint)
+
+    def scalar(kind):
+        def convert(text: str):
+            if optional and text.lower() == "none":
+                return None
+            if kind is bool:
+                if text.lower() in ("true", "1", "yes"):
+                    return True
+                if text.lower() in ("false", "0", "no"):
+                    return False
+                raise ValueError(f"expected true or false, got {text!r}")
+            return kind(text)
+
+        return convert
+
+    if typing.get_origin(base) is tuple:
+        args = typing.get_args(base)
+        kind = args[0]
+        nargs = "+" if len(args) == 2 and args[1] is Ellipsis else len(args)
+
+        def convert_tuple(values):
+            if optional and len(values) == 1 and values[0].lower() == "none":
+                return None
+            return tuple(scalar(kind)(v) for v in values)
+
+        return {"nargs": nargs, "metavar": kind.__name__.upper()}, convert_tuple
+    metavar = "{true,false}" if base is bool else base.__name__.upper()
+    return {"metavar": metavar}, scalar(base)
+
+
+def _add_fields(parser, cls, prefix: str, skip=()) -> dict[str, tuple[str, object]]:
+    """One option per dataclass field; returns {dest: (field name, converter)}."""
+    hints = typing.get_type_hints(cls)
+    group = parser.add_argument_group(
+        f"{cls.__name__} fields" + (f" ({prefix}*)" if prefix else "")
+    )
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        kwargs, convert = _parser_for(hints[f.name])
+        flag = "--" + prefix + f.name.replace("_", "-")
+        dest = (prefix + f.name).replace(".", "__")
+        default = f.default if f.default is not dataclasses.MISSING else "(preset)"
+        group.add_argument(flag, dest=dest, default=None, help=f"default: {default}", **kwargs)
+        out[dest] = (f.name, convert)
+    return out
+
+
+def _train_parser(sub):
+    from jaxvrp.env.config import EnvConfig
+    from jaxvrp.policy.config import ModelConfig
+    from jaxvrp.train.config import PRESETS, STAGES, TrainConfig
+
+    p = sub.add_parser(
+        "train",
+        help="train a stage (expert, macopo, mapg)",
+        description="Train one stage into a run directory (config, metrics, checkpoints). "
+        "Presets give every field; the options below override single fields.",
+    )
+    p.add_argument("--stage", required=True, choices=STAGES)
+    p.add_argument("--preset", default="cpu", choices=PRESETS, help="default: cpu")
+    p.add_argument("--out", required=True, type=Path, help="run directory")
+    p.add_argument("--expert", type=Path, help="stage-1 run directory (macopo, init_from_expert)")
+    p.add_argument("--iterations", type=int, help="iterations of the stage")
+    p.add_argument("--k1-range", nargs=2, type=int, metavar=("LO", "HI"), help="k1 ~ U(LO, HI)")
+    p.add_argument("--k2-range", nargs=2, type=int, metavar=("LO", "HI"), help="k2 ~ U(LO, HI)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    fields = {
+        "train": _add_fields(p, TrainConfig, "", skip=_SPECIAL),
+        "env": _add_fields(p, EnvConfig, "env.", skip=("max_k1", "max_k2")),
+        "model": _add_fields(p, ModelConfig, "model."),
+    }
+    p.set_defaults(handler=_train, fields=fields)
+
+
+def _collect(args, fields) -> dict:
+    out = {}
+    for dest, (name, convert) in fields.items():
+        raw = getattr(args, dest)
+        if raw is None:
+            continue
+        try:
+            out[name] = convert(raw)
+        except ValueError as e:
+            flag = "--" + dest.replace("__", ".").replace("_", "-")
+            raise ValueError(f"{flag}: {e}") from None
+    return out
+
+
+def config_from_args(args):
+    """The `TrainConfig` the parsed `jaxvrp train` options describe."""
+    from jaxvrp.env.config import EnvConfig
+    from jaxvrp.train.config import TrainConfig
+
+    base = TrainConfig.preset(args.preset, args.stage)
+    overrides = _collect(args, args.fields["train"])
+    env = _collect(args, args.fields["env"])
+    model = _collect(args, args.fields["model"])
+    if env:
+        overrides["env"] = EnvConfig(**{**base.env.__dict__, **env})
+    if model:
+        overrides["model"] = dataclasses.replace(base.model, **model)
+    for name in ("iterations", "seed"):
+        if getattr(args, name) is not None:
+            overrides[name] = getattr(args, name)
+    for name in ("k1_range", "k2_range"):
+        if getattr(args, name) is not None:
+            overrides[name] = tuple(getattr(args, name))
+    return dataclasses.replace(base, **overrides)
+
+
+def _train(args) -> int:
+    from jaxvrp.train.run import make_train
+
+    config = config_from_args(args)
+    trainer = make_train(config, args.expert)
+    print(
+        f"jaxvrp train: stage {config.stage}, preset {args.preset}, "
+        f"{config.iterations} iterations of {config.batch_size} episodes "
+        f"(N={config.env.num_customers}, M={config.env.num_vehicles}, "
+        f"k1 in {config.ks[0]}, k2 in {config.ks[1]}, model {trainer.config.model.variant})",
+        flush=True,
+    )
+    trainer.run(args.out, resume=args.resume, progress=not args.no_progress)
+    out = args.out.resolve()
+    print(f"results in {out}: config.json, run.json, metrics.jsonl, checkpoints/", flush=True)
+    return 0
+
+
+def _plot_parser(sub):
+    p = sub.add_parser(
+        "plot",
+        help="plot training curves of run directories",
+        description="Training curves from run directories: mean episode reward (MACOPO "
+        "against MAPG: the paper's Fig. 2), beta1 (Fig. 3), the divergences and the "
+        "expert's mass outside the PO action set.",
+    )
+    p.add_argument("runs", nargs="+", type=Path, help="run directories")
+    p.add_argument("--out", type=Path, default=Path("."), help="folder for the PNG files")
+    p.set_defaults(handler=_plot)
+
+
+def _plot(args) -> int:
+    from jaxvrp.train.plots import plot_runs
+
+    for path in plot_runs(args.runs, args.out):
+        print(f"wrote {path}")
+    return 0
+
+
+def enable_compilation_cache() -> None:
+    """XLA's persistent compilation cache (`JAXVRP_COMPILATION_CACHE`, default
+    ~/.cache/jaxvrp/xla; "off" disables it): a resumed or repeated run skips compiling."""
+    where = os.environ.get("JAXVRP_COMPILATION_CACHE", str(Path.home() / ".cache/jaxvrp/xla"))
+    if where.lower() == "off" or os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", where)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="jaxvrp", description="Multi-vehicle routing under restricted observability."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    _train_parser(sub)
+    _plot_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "train":
+            enable_compilation_cache()
+        return args.handler(args)
+    except ValueError as e:
+        print(f"jaxvrp {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

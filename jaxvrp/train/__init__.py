@@ -1,0 +1,20 @@
+"""Training: pure losses, the stages (FO expert, MACOPO, MAPG) on the shared rollout,
+runs with checkpoints and resumption, and `load_policy`.
+
+Imports the environment and the policy (env <- policy <- train).
+"""
+
+from jaxvrp.train.checkpoint import load_policy
+from jaxvrp.train.config import TrainConfig
+from jaxvrp.train.run import Trainer, make_train, read_metrics
+from jaxvrp.train.stages import Stage, TrainState
+
+__all__ = [
+    "Stage",
+    "TrainConfig",
+    "TrainState",
+    "Trainer",
+    "load_policy",
+    "make_train",
+    "read_metrics",
+]

@@ -1,0 +1,208 @@
+"""Run directories: the config beside the run, orbax checkpoints of the training state,
+and `load_policy` (SPEC section 7).
+
+A run directory holds:
+- `config.json`: the `TrainConfig` (its model variant resolved), written once;
+- `run.json`: package versions, git revision, host, the expert's directory (stage 2);
+- `metrics.jsonl`: one JSON object per iteration;
+- `checkpoints/<iteration>/`: orbax checkpoints of the whole `TrainState` (parameters,
+  optimiser states, log beta1, PRNG key, iteration), written atomically (orbax writes a
+  temporary directory and renames it when complete, so a run killed during a save
+  leaves its previous checkpoint as the latest complete one).
+
+Nothing here unpickles: configs are JSON, checkpoints are orbax's array stores with
+JSON metadata, restored into a structure built from the config.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import jax
+
+from jaxvrp.policy.model import PolicyModel
+from jaxvrp.train.config import TrainConfig
+from jaxvrp.train.stages import Stage, TrainState
+
+CONFIG_FILE = "config.json"
+RUN_FILE = "run.json"
+METRICS_FILE = "metrics.jsonl"
+CHECKPOINTS = "checkpoints"
+
+
+def read_config(run_dir: str | os.PathLike) -> TrainConfig:
+    """The `TrainConfig` of a run directory; `ValueError` if missing or unreadable."""
+    path = Path(run_dir) / CONFIG_FILE
+    if not Path(run_dir).is_dir():
+        raise ValueError(f"{run_dir}: not a directory (expected a jaxvrp run directory)")
+    if not path.is_file():
+        raise ValueError(f"{run_dir}: no {CONFIG_FILE}; not a jaxvrp run directory")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: unreadable config ({e})") from None
+    try:
+        return TrainConfig.from_dict(data)
+    except ValueError as e:
+        raise ValueError(f"{path}: invalid config: {e}") from None
+
+
+def write_json_atomic(path: Path, text: str) -> None:
+    """Writes `text` to `path` via a temporary file and a rename (never half a file)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def config_differences(a: TrainConfig, b: TrainConfig, ignore=("iterations",)) -> list[str]:
+    """Names of the fields (dotted for env / model) where two configs differ."""
+    da, db = a.to_dict(), b.to_dict()
+    out = []
+    for name in sorted(set(da) | set(db)):
+        if name in ignore:
+            continue
+        va, vb = da.get(name), db.get(name)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += [f"{name}.{k}" for k in sorted(set(va) | set(vb)) if va.get(k) != vb.get(k)]
+        elif va != vb:
+            out.append(name)
+    return out
+
+
+def run_info(expert_dir: str | None) -> dict[str, Any]:
+    """What is written beside a run: versions, git revision, host."""
+    import flax
+    import optax
+
+    try:
+        import orbax.checkpoint as ocp
+
+        orbax_version = ocp.__version__
+    except (ImportError, AttributeError):
+        orbax_version = None
+    from jaxvrp import __version__
+
+    root = Path(__file__).resolve().parents[2]
+    try:
+        rev = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=False,
+            timeout=10,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            check=False,
+            timeout=10,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        rev, dirty = "", ""
+    return {
+        "versions": {
+            "jaxvrp": __version__,
+            "jax": jax.__version__,
+            "flax": flax.__version__,
+            "optax": optax.__version__,
+            "orbax-checkpoint": orbax_version,
+            "python": platform.python_version(),
+        },
+        "git_revision": rev or None,
+        "git_dirty": bool(dirty) if rev else None,
+        "backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+        "host": platform.node(),
+        "expert_dir": None if expert_dir is None else str(Path(expert_dir).resolve()),
+    }
+
+
+# ---------------------------------------------------------------- checkpoints
+
+
+def _manager(run_dir: Path, read_only: bool = False):
+    import orbax.checkpoint as ocp
+
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=2,
+        create=not read_only,
+        read_only=read_only,
+        enable_async_checkpointing=False,
+        cleanup_tmp_directories=not read_only,
+    )
+    return ocp.CheckpointManager((run_dir / CHECKPOINTS).resolve(), options=options)
+
+
+def save_checkpoint(run_dir: Path, state: TrainState) -> None:
+    """Saves `state` under its iteration (atomically, synchronously)."""
+    import orbax.checkpoint as ocp
+
+    with _manager(run_dir) as mngr:
+        mngr.save(int(state.iteration), args=ocp.args.StandardSave(state))
+        mngr.wait_until_finished()
+
+
+def latest_iteration(run_dir: Path) -> int | None:
+    """The iteration of the latest complete checkpoint, None if there is none."""
+    if not (run_dir / CHECKPOINTS).is_dir():
+        return None
+    with _manager(run_dir, read_only=True) as mngr:
+        return mngr.latest_step()
+
+
+def restore_checkpoint(run_dir: Path, target: TrainState, iteration: int | None = None):
+    """The `TrainState` of the latest complete checkpoint (or of `iteration`), restored
+    into the structure of `target` (shapes and dtypes; e.g. `jax.eval_shape` of the
+    stage's `init`). `ValueError` if there is none or it cannot be read."""
+    import orbax.checkpoint as ocp
+
+    run_dir = Path(run_dir)
+    step = latest_iteration(run_dir) if iteration is None else iteration
+    if step is None:
+        raise ValueError(f"{run_dir}: no complete checkpoint in {run_dir / CHECKPOINTS}")
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
+    try:
+        with _manager(run_dir, read_only=True) as mngr:
+            state = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
+    except Exception as e:  # orbax / tensorstore raise many types for a damaged store
+        raise ValueError(
+            f"{run_dir}: checkpoint {step} is corrupt or incompatible with config.json "
+            f"({type(e).__name__}: {str(e)[:300]})"
+        ) from None
+    return state
+
+
+def abstract_state(config: TrainConfig):
+    """Shapes and dtypes of the `TrainState` of a run of `config` (nothing computed)."""
+    return jax.eval_shape(Stage.create(config).init, jax.random.key(0))
+
+
+# ---------------------------------------------------------------- load_policy
+
+
+def load_policy(run_dir_or_name: str | os.PathLike):
+    """(env_config, params, apply) of the latest complete checkpoint of a run directory
+    of any stage (SPEC section 7). `env_config` is the `EnvConfig` the policy was
+    trained for (its buffers K1, K2 those of the trained k), `apply(params,
+    observation) -> (logits [1+K2], value [])` the pure single-observation contract.
+    Unpickles nothing; a missing, partial or incompatible directory raises
+    `ValueError` naming what is wrong."""
+    path = Path(run_dir_or_name)
+    if not path.exists():
+        raise ValueError(
+            f"{run_dir_or_name!s}: no such run directory (and no policy of that name ships "
+            "with jaxvrp; shipped names: none yet)"
+        )
+    config = read_config(path)
+    state = restore_checkpoint(path, abstract_state(config))
+    model = PolicyModel.create(config.model, config.stage_env)
+    return config.stage_env, state.params, model.apply

@@ -1,0 +1,220 @@
+"""Static settings of a training run: a frozen dataclass validated on construction, its
+presets (`paper`, `cpu`), and its JSON form (what a run directory stores)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from typing import Any
+
+from jaxvrp.env.config import EnvConfig, is_finite, is_int
+from jaxvrp.policy.config import ModelConfig
+
+STAGES = ("expert", "macopo", "mapg")
+DIVERGENCES = ("kl", "cross_entropy")
+PRESETS = ("cpu", "paper")
+
+
+def _check(ok: bool, field: str, allowed: str, value: object) -> None:
+    if not ok:
+        raise ValueError(f"TrainConfig.{field} must be {allowed}; got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """One training stage (SPEC section 5), passed whole to `make_train`.
+
+    Attributes:
+      stage: "expert" (stage 1: actor and critic on the FO view), "macopo" (stage 2:
+        the PO policy guided by a frozen expert, learned beta1) or "mapg" (stage 2 with
+        beta1 = 0: no expert at all).
+      env: the instance distribution (N, M, ...). Its neighbour buffers are set by the
+        stage (`stage_env`), so `max_k1` / `max_k2` here are ignored.
+      model: the policy / critic network (its variant resolved when the run starts).
+      batch_size: episodes per iteration.
+      iterations: iterations of the whole stage (`epochs * iterations_per_epoch` in the
+        paper's terms).
+      iterations_per_epoch: for reporting only (the paper's epoch is 2,500 iterations).
+      chunk_iterations: iterations jitted together as one `lax.scan`; metrics are
+        written and checkpoints saved at chunk boundaries.
+      checkpoint_every: save a checkpoint every this many chunks (and at the end).
+      learning_rate: Adam step size of the policy / critic parameters.
+      max_grad_norm: clip the global gradient norm to this; None = no clipping.
+      beta2: weight of the value error (R - V)^2.
+      discount: of the reward-to-go (1 = undiscounted, the default).
+      normalize_advantages: standardise the advantages over the live decisions of the
+        batch before the policy-gradient term.
+      return_scale: the critic predicts R / return_scale (so its error is O(1)); the
+        advantages are R - return_scale * V. 1 = the literal loss.
+      beta1_init: beta1 at the start (MACOPO).
+      beta1_learning_rate: Adam step size of log beta1 (MACOPO), minimising
+        J = beta1 (target_divergence - sg(E[D])) (paper eq. 19).
+      target_divergence: H-bar of eq. 19.
+      divergence: the D that beta1 holds against its target: "kl" = KL(mu~ || pi)
+        (default; see SPEC section 5) or "cross_entropy" = H(mu~ || pi), the literal
+        eq. 19. The policy's loss uses H(mu~ || pi) either way (the same gradient).
+      k1_range, k2_range: (lo, hi) of the per-instance k1 and k2, each drawn uniformly
+        from lo..hi (stage 2; the expert always sees k1 = M-1, k2 = N). None = the
+        paper's policy 2: k1 = M-1, k2 ~ U(min(10, N), N).
+      init_from_expert: stage 2 starts from the expert's parameters instead of fresh
+        ones (the expert's model config is then used).
+      seed: of the whole run (instances, k, actions, initial parameters).
+    """
+
+    stage: str = "expert"
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    batch_size: int = 512
+    iterations: int = 250_000
+    iterations_per_epoch: int = 2_500
+    chunk_iterations: int = 25
+    checkpoint_every: int = 4
+    learning_rate: float = 1e-4
+    max_grad_norm: float | None = None
+    beta2: float = 1.0
+    discount: float = 1.0
+    normalize_advantages: bool = False
+    return_scale: float = 1.0
+    beta1_init: float = 1.0
+    beta1_learning_rate: float = 1e-4
+    target_divergence: float = 1.0
+    divergence: str = "kl"
+    k1_range: tuple[int, int] | None = None
+    k2_range: tuple[int, int] | None = None
+    init_from_expert: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _check(self.stage in STAGES, "stage", f"one of {STAGES}", self.stage)
+        _check(isinstance(self.env, EnvConfig), "env", "an EnvConfig", self.env)
+        _check(isinstance(self.model, ModelConfig), "model", "a ModelConfig", self.model)
+        for name in ("batch_size", "iterations", "iterations_per_epoch", "chunk_iterations"):
+            v = getattr(self, name)
+            _check(is_int(v) and v >= 1, name, "an int >= 1", v)
+        v = self.checkpoint_every
+        _check(is_int(v) and v >= 1, "checkpoint_every", "an int >= 1", v)
+        for name in ("learning_rate", "return_scale"):
+            v = getattr(self, name)
+            _check(is_finite(v) and v > 0, name, "a finite number > 0", v)
+        for name in ("beta2", "beta1_learning_rate", "target_divergence"):
+            v = getattr(self, name)
+            _check(is_finite(v) and v >= 0, name, "a finite number >= 0", v)
+        v = self.beta1_init
+        _check(
+            is_finite(v) and v > 0, "beta1_init", "a finite number > 0 (log beta1 is learned)", v
+        )
+        v = self.max_grad_norm
+        _check(v is None or (is_finite(v) and v > 0), "max_grad_norm", "None or a number > 0", v)
+        v = self.discount
+        _check(is_finite(v) and 0 < v <= 1, "discount", "in (0, 1]", v)
+        for name in ("normalize_advantages", "init_from_expert"):
+            v = getattr(self, name)
+            _check(isinstance(v, bool), name, "a bool", v)
+        _check(
+            self.divergence in DIVERGENCES, "divergence", f"one of {DIVERGENCES}", self.divergence
+        )
+        _check(is_int(self.seed) and self.seed >= 0, "seed", "an int >= 0", self.seed)
+        m, n = self.env.num_vehicles, self.env.num_customers
+        for name, lo, hi in (("k1_range", 0, m - 1), ("k2_range", 1, n)):
+            r = getattr(self, name)
+            ok = r is None or (
+                isinstance(r, tuple)
+                and len(r) == 2
+                and all(is_int(x) for x in r)
+                and lo <= r[0] <= r[1] <= hi
+            )
+            _check(ok, name, f"None or (lo, hi) with {lo} <= lo <= hi <= {hi}", r)
+
+    # ------------------------------------------------------------------ derived
+
+    @property
+    def ks(self) -> tuple[tuple[int, int], tuple[int, int]]:
+        """((k1 lo, hi), (k2 lo, hi)) the episodes of this stage are run with."""
+        m, n = self.env.num_vehicles, self.env.num_customers
+        if self.stage == "expert":
+            return (m - 1, m - 1), (n, n)
+        k1 = self.k1_range if self.k1_range is not None else (m - 1, m - 1)
+        k2 = self.k2_range if self.k2_range is not None else (min(10, n), n)
+        return k1, k2
+
+    @property
+    def stage_env(self) -> EnvConfig:
+        """`env` with buffers sized by the largest k trained (K1 = k1 hi, K2 = k2 hi)."""
+        (_, k1_hi), (_, k2_hi) = self.ks
+        return dataclasses.replace(self.env, max_k1=k1_hi, max_k2=k2_hi)
+
+    @property
+    def uses_expert(self) -> bool:
+        return self.stage == "macopo" or (self.stage == "mapg" and self.init_from_expert)
+
+    @property
+    def epochs(self) -> float:
+        return self.iterations / self.iterations_per_epoch
+
+    # ------------------------------------------------------------------ presets
+
+    @classmethod
+    def preset(cls, name: str, stage: str = "expert", **overrides) -> TrainConfig:
+        """`paper` (the paper's hyper-parameters, SPEC section 5) or `cpu` (a small model
+        that trains a stage in at most 30 minutes on a 2-core CPU), with overrides."""
+        if name == "paper":
+            fields: dict[str, Any] = {}
+        elif name == "cpu":
+            fields = {
+                "model": ModelConfig.small(variant="fast"),
+                "batch_size": 256,
+                "iterations": 3_000,
+                "iterations_per_epoch": 100,
+                "chunk_iterations": 10,
+                "checkpoint_every": 5,
+                "learning_rate": 1e-3,
+                "max_grad_norm": 1.0,
+                "normalize_advantages": True,
+                "return_scale": 10.0,
+                "beta1_learning_rate": 1e-2,
+                "target_divergence": 0.1,
+            }
+        else:
+            raise ValueError(f"preset must be one of {PRESETS}; got {name!r}")
+        return cls(**{**fields, "stage": stage, **overrides})
+
+    # ------------------------------------------------------------------ JSON
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """The inverse of `to_dict` (lists back to tuples). Unknown or missing fields and
+        invalid values raise `ValueError`."""
+        if not isinstance(data, dict):
+            raise ValueError(f"a TrainConfig must be a JSON object; got {type(data).__name__}")
+        fields = dict(data)
+        fields["env"] = _dataclass_from(EnvConfig, fields.get("env", {}))
+        fields["model"] = _dataclass_from(ModelConfig, fields.get("model", {}))
+        return _dataclass_from(cls, fields)
+
+
+def _dataclass_from(cls, data: dict[str, Any]):
+    if isinstance(data, cls):
+        return data
+    if not isinstance(data, dict):
+        raise ValueError(f"{cls.__name__} must be a JSON object; got {data!r}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields {unknown}")
+    hints = typing.get_type_hints(cls)
+    values = {}
+    for name, value in data.items():
+        if isinstance(value, list) and "tuple" in str(hints[name]):
+            value = tuple(value)
+        values[name] = value
+    try:
+        return cls(**values)
+    except TypeError as e:
+        raise ValueError(f"{cls.__name__}: {e}") from None

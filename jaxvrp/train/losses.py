@@ -1,0 +1,146 @@
+"""Pure losses of both training stages (SPEC section 5), each `(loss, metrics)` of arrays.
+
+Arrays are per decision with the time axis last: [T] for one episode or [B, T] for a
+batch (any leading axes); action-slot axes come after it ([..., T, A]). Every mean is
+over the live decisions (`Trajectory.valid`) only; nothing recorded at a step after an
+episode's end is read. Masked action slots hold `finfo.min` logits (probability 0) and
+are excluded by the action mask, so `0 log 0` terms are exactly 0 and never NaN.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
+    """[] mean of `x` over the True entries of `mask` (0 when there are none)."""
+    x = jnp.where(mask, x, 0.0)
+    return jnp.sum(x) / jnp.maximum(jnp.sum(mask), 1)
+
+
+def reward_to_go(reward: jax.Array, valid: jax.Array, discount: float = 1.0) -> jax.Array:
+    """[..., T] R_t = sum_{s >= t} discount^(s - t) r_s over the live decisions of each
+    episode (undiscounted by default); 0 at steps that are not live."""
+    reward = jnp.where(valid, reward, 0.0)
+    if discount == 1.0:
+        returns = jnp.flip(jnp.cumsum(jnp.flip(reward, -1), axis=-1), -1)
+    else:
+
+        def back(g, r):
+            g = r + discount * g
+            return g, g
+
+        rewards = jnp.moveaxis(reward, -1, 0)
+        _, returns = jax.lax.scan(back, jnp.zeros_like(rewards[0]), rewards, reverse=True)
+        returns = jnp.moveaxis(returns, 0, -1)
+    return jnp.where(valid, returns, 0.0)
+
+
+def advantages(returns: jax.Array, values: jax.Array, valid: jax.Array) -> jax.Array:
+    """[..., T] A_t = R_t - V(s_t) on live decisions, 0 elsewhere."""
+    return jnp.where(valid, returns - values, 0.0)
+
+
+def normalize(x: jax.Array, valid: jax.Array, eps: float = 1e-8) -> jax.Array:
+    """`x` standardised over its live entries (mean 0, std 1), 0 elsewhere."""
+    mean = masked_mean(x, valid)
+    std = jnp.sqrt(masked_mean((x - mean) ** 2, valid))
+    return jnp.where(valid, (x - mean) / (std + eps), 0.0)
+
+
+def chosen_log_prob(logits: jax.Array, slot: jax.Array) -> jax.Array:
+    """[..., T] log pi(slot) from logits [..., T, A] and chosen slots [..., T]."""
+    logp = jax.nn.log_softmax(logits, axis=-1)
+    return jnp.take_along_axis(logp, slot[..., None].astype(jnp.int32), axis=-1)[..., 0]
+
+
+def policy_gradient_loss(
+    log_prob: jax.Array, advantage: jax.Array, valid: jax.Array
+) -> tuple[jax.Array, dict]:
+    """-E[log pi(a|o) sg(A)] over live decisions."""
+    loss = -masked_mean(log_prob * jax.lax.stop_gradient(advantage), valid)
+    return loss, {"pg_loss": loss}
+
+
+def value_loss(values: jax.Array, targets: jax.Array, valid: jax.Array) -> tuple[jax.Array, dict]:
+    """E[(target - V)^2] over live decisions (the beta2 term, unweighted)."""
+    loss = masked_mean((targets - values) ** 2, valid)
+    return loss, {"value_loss": loss}
+
+
+def policy_entropy(logits: jax.Array, action_mask: jax.Array, valid: jax.Array) -> jax.Array:
+    """[] mean entropy of pi over live decisions (masked slots contribute 0)."""
+    logp = jax.nn.log_softmax(logits, axis=-1)
+    ent = -jnp.sum(jnp.where(action_mask, jnp.exp(logp) * logp, 0.0), axis=-1)
+    return masked_mean(ent, valid)
+
+
+def renormalised_expert(
+    expert_logits: jax.Array,
+    expert_nodes: jax.Array,
+    expert_mask: jax.Array,
+    po_nodes: jax.Array,
+    po_mask: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """(log mu~ [..., 1+K2], mass outside [...]): the expert's distribution over the PO
+    action set, renormalised, and the probability mass it puts outside that set.
+
+    `expert_logits` [..., 1+N'] and `expert_mask` [..., 1+N'] are over the expert's (FO)
+    action slots, `expert_nodes` [..., N'] the node behind each of its customer slots;
+    `po_nodes` [..., K2] and `po_mask` [..., 1+K2] likewise for the PO view. Slot 0 is
+    the depot in both. The logits are matched by node (every valid PO slot holds a
+    pending customer, which the FO view holds too); masked PO slots get `finfo.min`
+    logits before the log-softmax, so their mu~ is exactly 0. A stop-gradient constant
+    (the expert is frozen).
+    """
+    expert_logits = jax.lax.stop_gradient(expert_logits)
+    fmin = jnp.finfo(expert_logits.dtype).min
+    zero = jnp.zeros_like(po_nodes[..., :1])
+    po = jnp.where(po_mask, jnp.concatenate([zero, po_nodes], -1), -1)
+    fo = jnp.where(expert_mask, jnp.concatenate([zero, expert_nodes], -1), -2)
+    match = po[..., :, None] == fo[..., None, :]  # [..., 1+K2, 1+N']
+    moved = jnp.sum(jnp.where(match, expert_logits[..., None, :], 0.0), axis=-1)
+    moved = jnp.where(po_mask, moved, fmin)
+    log_in = jax.nn.logsumexp(moved, axis=-1)
+    log_all = jax.nn.logsumexp(jnp.where(expert_mask, expert_logits, fmin), axis=-1)
+    outside = jnp.clip(1.0 - jnp.exp(log_in - log_all), 0.0, 1.0)
+    return jax.nn.log_softmax(moved, axis=-1), outside
+
+
+def cross_observability_divergence(
+    logits: jax.Array, action_mask: jax.Array, log_mu: jax.Array, valid: jax.Array
+) -> tuple[jax.Array, dict]:
+    """H(mu~ || pi) = -sum_a mu~(a) log pi(a) averaged over live decisions, and KL.
+
+    `logits` [..., T, A] of the PO policy pi with `action_mask` [..., T, A]; `log_mu`
+    [..., T, A] the renormalised expert over the same slots (`renormalised_expert`),
+    held constant. 0 log 0 = 0: slots where mu~ is 0 contribute nothing.
+
+    Metrics (means over live decisions): `cross_entropy` H(mu~ || pi), `kl`
+    KL(mu~ || pi) = H(mu~ || pi) - H(mu~) (the same gradient), `expert_entropy` H(mu~).
+    """
+    log_mu = jax.lax.stop_gradient(log_mu)
+    mu = jnp.where(action_mask, jnp.exp(log_mu), 0.0)
+    log_pi = jax.nn.log_softmax(logits, axis=-1)
+    ce = -jnp.sum(jnp.where(mu > 0, mu * log_pi, 0.0), axis=-1)
+    h_mu = -jnp.sum(jnp.where(mu > 0, mu * log_mu, 0.0), axis=-1)
+    cross_entropy = masked_mean(ce, valid)
+    kl = masked_mean(ce - h_mu, valid)
+    return cross_entropy, {
+        "cross_entropy": cross_entropy,
+        "kl": kl,
+        "expert_entropy": masked_mean(h_mu, valid),
+    }
+
+
+def beta1_loss(
+    log_beta1: jax.Array, divergence: jax.Array, target: float
+) -> tuple[jax.Array, dict]:
+    """J(beta1) = beta1 (target - sg(D)), beta1 = exp(log beta1) (paper eq. 19).
+
+    Its gradient in log beta1 is beta1 (target - D): minimising it raises beta1 while the
+    divergence D is above the target and lowers it once D is below."""
+    beta1 = jnp.exp(log_beta1)
+    loss = beta1 * (target - jax.lax.stop_gradient(divergence))
+    return loss, {"beta1_loss": loss, "beta1": beta1}

@@ -1,0 +1,284 @@
+"""Training runs: `make_train(config)` builds a stage and checks everything it needs
+before any compute; `Trainer.run(out_dir)` runs it in jitted chunks of iterations,
+appends metrics, saves checkpoints at chunk boundaries and resumes from the latest
+complete one.
+
+Resuming is exact: the whole `TrainState` (PRNG key included) is checkpointed, and the
+chunks of a resumed run fall on the same iteration boundaries as those of an
+uninterrupted run (multiples of `chunk_iterations`), so both run the same compiled
+programs on the same inputs and end with bit-identical parameters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from jaxvrp.policy.model import PolicyModel
+from jaxvrp.train import checkpoint as ckpt
+from jaxvrp.train.config import TrainConfig
+from jaxvrp.train.stages import Stage, TrainState
+
+# Shown on the progress bar, in this order, when the stage reports them.
+PROGRESS_FIELDS = ("reward", "loss", "kl", "beta1")
+
+
+@dataclasses.dataclass
+class Trainer:
+    """A checked, ready-to-run training stage."""
+
+    config: TrainConfig  # the model's variant resolved
+    stage: Stage
+    expert_params: Any = None  # the frozen expert (MACOPO) or the initial parameters
+    expert_dir: Path | None = None
+
+    def init_state(self) -> TrainState:
+        """The state before iteration 0, from `config.seed`."""
+        init_params = self.expert_params if self.config.init_from_expert else None
+        return self.stage.init(jax.random.key(self.config.seed), init_params)
+
+    def chunk_fn(self) -> Callable:
+        """`chunk(state, expert_params, length) -> (state, metrics [length])`, jitted."""
+        return jax.jit(self.stage.run_chunk, static_argnums=2)
+
+    def schedule(self, start: int) -> list[int]:
+        """Chunk lengths from iteration `start` to the end, on multiples of
+        `chunk_iterations` (the same boundaries whatever the start)."""
+        c, total = self.config.chunk_iterations, self.config.iterations
+        out, it = [], start
+        while it < total:
+            n = min(c - it % c, total - it)
+            out.append(n)
+            it += n
+        return out
+
+    def run(
+        self, out_dir: str | os.PathLike, resume: bool = False, progress: bool = True
+    ) -> TrainState:
+        """Trains into `out_dir` (created), or continues the run there with `resume`.
+        Returns the final state."""
+        out = Path(out_dir)
+        state = self._prepare(out, resume)
+        expert = self.expert_params if self.config.stage == "macopo" else None
+        lengths = self.schedule(int(state.iteration))
+        bar = _progress(self.config, int(state.iteration), progress)
+        writer = _tensorboard(out)
+        chunk = self.chunk_fn()
+        compiled: dict[int, Any] = {}
+        every = self.config.checkpoint_every
+        try:
+            for i, length in enumerate(lengths):
+                if length not in compiled:
+                    t0 = time.perf_counter()
+                    compiled[length] = chunk.lower(state, expert, length).compile()
+                    _log(
+                        bar,
+                        f"compiled a chunk of {length} iterations in "
+                        f"{time.perf_counter() - t0:.1f} s",
+                    )
+                t0 = time.perf_counter()
+                state, metrics = compiled[length](state, expert)
+                metrics = jax.device_get(metrics)
+                seconds = time.perf_counter() - t0
+                rows = self._rows(metrics, int(state.iteration), length, seconds)
+                _append_metrics(out, rows, writer)
+                end = int(state.iteration)
+                last = i == len(lengths) - 1
+                if last or (end // self.config.chunk_iterations) % every == 0:
+                    ckpt.save_checkpoint(out, state)
+                if bar is not None:
+                    bar.update(length)
+                    bar.set_postfix(
+                        {k: f"{rows[-1][k]:.3g}" for k in PROGRESS_FIELDS if k in rows[-1]}
+                    )
+        finally:
+            if bar is not None:
+                bar.close()
+            if writer is not None:
+                writer.close()
+        return state
+
+    # ------------------------------------------------------------------ internals
+
+    def _prepare(self, out: Path, resume: bool) -> TrainState:
+        """Creates or checks the run directory; the state to start from."""
+        config_path = out / ckpt.CONFIG_FILE
+        if config_path.exists():
+            if not resume:
+                raise ValueError(
+                    f"{out} already holds a run ({ckpt.CONFIG_FILE}); pass --resume to "
+                    "continue it, or choose another --out"
+                )
+            stored = ckpt.read_config(out)
+            diff = ckpt.config_differences(stored, self.config)
+            if diff:
+                raise ValueError(
+                    f"{out} holds another run's config: it differs in {', '.join(diff)}"
+                )
+            if stored.iterations != self.config.iterations:
+                ckpt.write_json_atomic(config_path, self.config.to_json())
+            step = ckpt.latest_iteration(out)
+            if step is not None:
+                state = ckpt.restore_checkpoint(out, jax.eval_shape(self.init_state), step)
+                _truncate_metrics(out, step)
+                return state
+        else:
+            out.mkdir(parents=True, exist_ok=True)
+            ckpt.write_json_atomic(config_path, self.config.to_json())
+            info = ckpt.run_info(None if self.expert_dir is None else str(self.expert_dir))
+            ckpt.write_json_atomic(out / ckpt.RUN_FILE, json.dumps(info, indent=2))
+        _truncate_metrics(out, 0)
+        return self.init_state()
+
+    def _rows(self, metrics: dict, end: int, length: int, seconds: float) -> list[dict]:
+        cfg = self.config
+        rows = []
+        for j in range(length):
+            it = end - length + j + 1
+            row = {"iteration": it, "epoch": it / cfg.iterations_per_epoch}
+            row["instances"] = it * cfg.batch_size
+            row |= {k: float(np.asarray(v)[j]) for k, v in metrics.items()}
+            row["chunk_instances_per_s"] = length * cfg.batch_size / seconds
+            rows.append(row)
+        return rows
+
+
+def make_train(config: TrainConfig, expert_dir: str | os.PathLike | None = None) -> Trainer:
+    """A `Trainer` for `config`, everything checked before any compute: stage 2 loads
+    the frozen expert from `expert_dir` (a stage-1 run directory, its latest complete
+    checkpoint) and checks it matches (N, M, the rest of the instance distribution, the
+    model); `ValueError` names what is wrong."""
+    config = dataclasses.replace(config, model=config.model.resolved())
+    needs_expert = config.stage == "macopo" or config.init_from_expert
+    if config.stage == "expert" and config.init_from_expert:
+        raise ValueError("TrainConfig.init_from_expert is for stage 2 (macopo, mapg) only")
+    if not needs_expert:
+        if expert_dir is not None:
+            raise ValueError(
+                f"an expert (--expert) is only used by stage 'macopo' or with "
+                f"init_from_expert; stage {config.stage!r} takes none"
+            )
+        return Trainer(config, Stage.create(config))
+    if expert_dir is None:
+        raise ValueError(
+            f"stage {config.stage!r} needs the expert's run directory (--expert DIR, a "
+            "stage 'expert' run)"
+        )
+    expert_dir = Path(expert_dir)
+    expert_config = ckpt.read_config(expert_dir)
+    if expert_config.stage != "expert":
+        raise ValueError(
+            f"{expert_dir} is a stage {expert_config.stage!r} run, not an expert (stage 1) run"
+        )
+    env_diff = [
+        f
+        for f in ckpt.config_differences(expert_config, config, ignore=())
+        if f.startswith("env.") and f not in ("env.max_k1", "env.max_k2")
+    ]
+    if env_diff:
+        raise ValueError(
+            f"expert {expert_dir} was trained on other instances: {', '.join(env_diff)} "
+            f"differ (expert: N={expert_config.env.num_customers}, "
+            f"M={expert_config.env.num_vehicles}; this run: N={config.env.num_customers}, "
+            f"M={config.env.num_vehicles})"
+        )
+    if expert_config.model != config.model:
+        diff = [
+            f.name
+            for f in dataclasses.fields(config.model)
+            if getattr(expert_config.model, f.name) != getattr(config.model, f.name)
+        ]
+        raise ValueError(
+            f"expert {expert_dir} has another model config ({', '.join(diff)} differ: "
+            f"expert {expert_config.model}, this run {config.model}); stage 2 uses the "
+            "expert's architecture"
+        )
+    expert_model = PolicyModel.create(expert_config.model, expert_config.stage_env)
+    expert_state = ckpt.restore_checkpoint(expert_dir, ckpt.abstract_state(expert_config))
+    stage = Stage.create(config, expert_model)
+    return Trainer(config, stage, expert_state.params, expert_dir)
+
+
+# ---------------------------------------------------------------- files and progress
+
+
+def _append_metrics(out: Path, rows: list[dict], writer) -> None:
+    with open(out / ckpt.METRICS_FILE, "a") as f:
+        for row in rows:
+            f.write(json.dumps(row) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    if writer is not None:
+        for row in rows:
+            for k, v in row.items():
+                if k != "iteration":
+                    writer.add_scalar(k, v, row["iteration"])
+
+
+def _truncate_metrics(out: Path, iteration: int) -> None:
+    """Keeps the metric rows up to `iteration` (those after the checkpoint a run resumes
+    from are recomputed), dropping a half-written last line."""
+    path = out / ckpt.METRICS_FILE
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if row.get("iteration", 0) <= iteration:
+            kept.append(line)
+    ckpt.write_json_atomic(path, "".join(line + "\n" for line in kept))
+
+
+def read_metrics(run_dir: str | os.PathLike) -> list[dict]:
+    """The metric rows of a run directory, in order."""
+    path = Path(run_dir) / ckpt.METRICS_FILE
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
+
+
+def _progress(config: TrainConfig, start: int, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(
+        total=config.iterations,
+        initial=start,
+        desc=f"train {config.stage}",
+        unit="it",
+        dynamic_ncols=True,
+        file=sys.stderr,
+    )
+
+
+def _log(bar, msg: str) -> None:
+    if bar is not None:
+        bar.write(msg, file=sys.stderr)
+
+
+def _tensorboard(out: Path):
+    """A TensorBoard writer when the optional `tensorboard` extra is installed."""
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(out / "tensorboard"))

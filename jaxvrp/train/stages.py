@@ -1,0 +1,223 @@
+"""The training stages as pure functions: one iteration is a rollout of the sampling
+policy (the shared `rollout`), the frozen expert's forward (MACOPO), the forward and
+backward of the loss through `PolicyModel.apply_batch`, and the optimiser updates of
+the parameters and of log beta1 (SPEC section 5).
+
+- stage 1 (`expert`): the actor and the critic on the FO view. Its episodes run with
+  k = (M-1, N), so the observation a vehicle gets from `step` *is* the FO view: the
+  rollout builds one observation per decision, not two.
+- stage 2 (`macopo`): the actor on the PO view (k1, k2 drawn per instance), the
+  centralized critic on the FO view of the same states (one `apply_batch` pass), the
+  expert on the FO view, its distribution renormalised over the PO action set.
+- `mapg`: stage 2 with beta1 = 0: no expert forward and no beta1 update.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from jaxvrp.env.constants import EXPIRED, LATE, SERVED
+from jaxvrp.env.dynamics import VRPTW
+from jaxvrp.env.rollout import rollout
+from jaxvrp.policy.model import ModelPolicy, PolicyModel
+from jaxvrp.train import losses
+from jaxvrp.train.config import TrainConfig
+
+Params = Any
+
+
+@struct.dataclass
+class TrainState:
+    """Everything a training run carries from one iteration to the next (and saves)."""
+
+    params: Params  # the trained policy / critic
+    opt_state: Any  # its optimiser state
+    log_beta1: jax.Array  # [] float32: log of the divergence weight (MACOPO)
+    beta1_opt_state: Any  # the optimiser state of log beta1
+    key: jax.Array  # [2] uint32: raw PRNG key data (a plain array, so it checkpoints)
+    iteration: jax.Array  # [] int32: iterations done
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One stage of `config` for its model (and the frozen expert's, for MACOPO)."""
+
+    config: TrainConfig
+    model: PolicyModel  # on `config.stage_env`
+    expert: PolicyModel | None = None  # MACOPO only (the frozen expert's network)
+
+    @classmethod
+    def create(cls, config: TrainConfig, expert_model: PolicyModel | None = None) -> Stage:
+        model = PolicyModel.create(config.model, config.stage_env)
+        return cls(config, model, expert_model if config.stage == "macopo" else None)
+
+    @property
+    def env(self) -> VRPTW:
+        return VRPTW(self.config.stage_env)
+
+    def optimizer(self) -> optax.GradientTransformation:
+        cfg = self.config
+        adam = optax.adam(cfg.learning_rate)
+        if cfg.max_grad_norm is None:
+            return adam
+        return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), adam)
+
+    def beta1_optimizer(self) -> optax.GradientTransformation:
+        return optax.adam(self.config.beta1_learning_rate)
+
+    def init(self, key: jax.Array, params: Params | None = None) -> TrainState:
+        """The state before the first iteration: fresh parameters from `key` unless
+        `params` are given (e.g. the expert's). Consumes `key`."""
+        key, sub = jax.random.split(key)
+        params = self.model.init(sub) if params is None else params
+        log_beta1 = jnp.log(jnp.asarray(self.config.beta1_init, jnp.float32))
+        return TrainState(
+            params=params,
+            opt_state=self.optimizer().init(params),
+            log_beta1=log_beta1,
+            beta1_opt_state=self.beta1_optimizer().init(log_beta1),
+            key=jax.random.key_data(key),
+            iteration=jnp.zeros((), jnp.int32),
+        )
+
+    # ------------------------------------------------------------------ one iteration
+
+    def sample_ks(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Per-instance k1, k2 [B], each uniform on its range. Consumes `key`."""
+        (k1_lo, k1_hi), (k2_lo, k2_hi) = self.config.ks
+        b = self.config.batch_size
+        a, c = jax.random.split(key)
+        k1 = jax.random.randint(a, (b,), k1_lo, k1_hi + 1, jnp.int32)
+        k2 = jax.random.randint(c, (b,), k2_lo, k2_hi + 1, jnp.int32)
+        return k1, k2
+
+    def collect(self, params: Params, key: jax.Array):
+        """A batch of fresh episodes played by the sampling policy. Consumes `key`.
+        Returns (initial states [B], final states [B], trajectory [B, T])."""
+        env, stage2 = self.env, self.config.stage != "expert"
+        k_reset, k_ks, k_roll = jax.random.split(key, 3)
+        k1, k2 = self.sample_ks(k_ks)
+        keys = jax.random.split(k_reset, self.config.batch_size)
+        states, timesteps = jax.vmap(env.reset)(keys, k1, k2)
+        policy = ModelPolicy(self.model, params, view="po", record_logits=False)
+        final, _, traj = rollout(
+            env,
+            policy,
+            k_roll,
+            states,
+            timesteps,
+            policy.init_carry(states),
+            record_observations=True,
+            record_full_observations=stage2,
+        )
+        return states, final, traj
+
+    def expert_log_probs(self, expert_params: Params, instances, traj):
+        """(log mu~ [B, T, 1+K2], mass outside the PO set [B, T]) of the frozen expert."""
+        if self.expert is None:
+            raise ValueError("stage 'macopo' needs the expert's model (Stage.create(..., expert))")
+        full = traj.full_observation
+        expert_logits, _ = self.expert.apply_batch(
+            expert_params, instances, full, traj.valid, remat=False
+        )
+        return losses.renormalised_expert(
+            expert_logits,
+            full.customer_nodes,
+            full.action_mask,
+            traj.observation.customer_nodes,
+            traj.observation.action_mask,
+        )
+
+    def loss(self, params, instances, traj, log_mu, beta1):
+        """The stage's loss of one batch (beta1 a constant; `log_mu` None without an
+        expert): (loss, metrics)."""
+        cfg = self.config
+        valid, obs = traj.valid, traj.observation
+        critic_obs = None if cfg.stage == "expert" else traj.full_observation
+        logits, values = self.model.apply_batch(
+            params, instances, obs, valid, critic_observations=critic_obs
+        )
+        returns = losses.reward_to_go(traj.reward, valid, cfg.discount)
+        adv = losses.advantages(returns, cfg.return_scale * values, valid)
+        if cfg.normalize_advantages:
+            adv = losses.normalize(adv, valid)
+        log_prob = losses.chosen_log_prob(logits, traj.info["slot"])
+        pg, metrics = losses.policy_gradient_loss(log_prob, adv, valid)
+        vl, m = losses.value_loss(values, returns / cfg.return_scale, valid)
+        metrics |= m
+        loss = pg + cfg.beta2 * vl
+        if log_mu is not None:
+            ce, m = losses.cross_observability_divergence(logits, obs.action_mask, log_mu, valid)
+            metrics |= m
+            loss = loss + beta1 * ce
+        metrics["entropy"] = losses.policy_entropy(logits, obs.action_mask, valid)
+        metrics["loss"] = loss
+        return loss, metrics
+
+    def update(self, state: TrainState, expert_params: Params | None = None):
+        """One training iteration: (new state, metrics of the batch)."""
+        cfg = self.config
+        key = jax.random.wrap_key_data(state.key)
+        key, k_collect = jax.random.split(key)
+        states, final, traj = self.collect(state.params, k_collect)
+        instances = states.instance
+        macopo = cfg.stage == "macopo"
+        log_mu, outside = (None, None)
+        if macopo:
+            log_mu, outside = self.expert_log_probs(expert_params, instances, traj)
+        beta1 = jnp.exp(state.log_beta1) if macopo else jnp.zeros((), jnp.float32)
+        grads, metrics = jax.grad(self.loss, has_aux=True)(
+            state.params, instances, traj, log_mu, jax.lax.stop_gradient(beta1)
+        )
+        updates, opt_state = self.optimizer().update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        log_beta1, beta1_opt_state = state.log_beta1, state.beta1_opt_state
+        if macopo:
+            target = metrics["kl"] if cfg.divergence == "kl" else metrics["cross_entropy"]
+            beta_grad, m = jax.grad(losses.beta1_loss, has_aux=True)(
+                state.log_beta1, target, cfg.target_divergence
+            )
+            metrics |= {"beta1_loss": m["beta1_loss"], "divergence": target}
+            step, beta1_opt_state = self.beta1_optimizer().update(beta_grad, beta1_opt_state)
+            log_beta1 = optax.apply_updates(log_beta1, step)
+            metrics["expert_mass_outside"] = losses.masked_mean(outside, traj.valid)
+        metrics |= episode_metrics(final, traj)
+        metrics["beta1"] = beta1
+        metrics["grad_norm"] = optax.global_norm(grads)
+        new_state = TrainState(
+            params=params,
+            opt_state=opt_state,
+            log_beta1=log_beta1,
+            beta1_opt_state=beta1_opt_state,
+            key=jax.random.key_data(key),
+            iteration=state.iteration + 1,
+        )
+        return new_state, metrics
+
+    def run_chunk(self, state: TrainState, expert_params: Params | None, length: int):
+        """`length` iterations as one `lax.scan`: (state, metrics [length, ...]). Jit it
+        with `length` static."""
+        return jax.lax.scan(lambda s, _: self.update(s, expert_params), state, None, length)
+
+
+def episode_metrics(final, traj) -> dict[str, jax.Array]:
+    """Batch means of the episode outcomes: total reward, served / late / expired
+    customers, live decisions, invalid actions."""
+    status = final.status
+    count = lambda code: jnp.mean(jnp.sum(status == code, axis=-1).astype(jnp.float32))  # noqa: E731
+    return {
+        "reward": jnp.mean(final.total_reward),
+        "served": count(SERVED),
+        "late": count(LATE),
+        "expired": count(EXPIRED),
+        "decisions": jnp.mean(jnp.sum(traj.valid, axis=-1).astype(jnp.float32)),
+        "invalid_actions": jnp.mean(
+            jnp.sum(traj.invalid_action & traj.valid, -1).astype(jnp.float32)
+        ),
+    }
