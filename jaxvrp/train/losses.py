@@ -39,7 +39,7 @@ def reward_to_go(reward: jax.Array, valid: jax.Array, discount: float = 1.0) -> 
 
 def advantages(returns: jax.Array, values: jax.Array, valid: jax.Array) -> jax.Array:
     """[..., T] A_t = R_t - V(s_t) on live decisions, 0 elsewhere."""
-    return jnp.where(valid, returns - values, 0.0)
+    return jnp.where(valid, returns - jnp.where(valid, values, 0.0), 0.0)
 
 
 def normalize(x: jax.Array, valid: jax.Array, eps: float = 1e-8) -> jax.Array:
@@ -59,12 +59,16 @@ def policy_gradient_loss(
     log_prob: jax.Array, advantage: jax.Array, valid: jax.Array
 ) -> tuple[jax.Array, dict]:
     """-E[log pi(a|o) sg(A)] over live decisions."""
+    log_prob = jnp.where(valid, log_prob, 0.0)  # what a dead step holds never reaches a gradient
+    advantage = jnp.where(valid, advantage, 0.0)
     loss = -masked_mean(log_prob * jax.lax.stop_gradient(advantage), valid)
     return loss, {"pg_loss": loss}
 
 
 def value_loss(values: jax.Array, targets: jax.Array, valid: jax.Array) -> tuple[jax.Array, dict]:
     """E[(target - V)^2] over live decisions (the beta2 term, unweighted)."""
+    values = jnp.where(valid, values, 0.0)  # what a dead step holds never reaches a gradient
+    targets = jnp.where(valid, targets, 0.0)
     loss = masked_mean((targets - values) ** 2, valid)
     return loss, {"value_loss": loss}
 

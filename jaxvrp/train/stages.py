@@ -189,7 +189,7 @@ class Stage:
             metrics["expert_mass_outside"] = losses.masked_mean(outside, traj.valid)
         metrics |= episode_metrics(final, traj)
         metrics["beta1"] = beta1
-        metrics["grad_norm"] = optax.global_norm(grads)
+        metrics["grad_norm"] = jnp.sqrt(sum(jnp.sum(g * g) for g in jax.tree.leaves(grads)))
         new_state = TrainState(
             params=params,
             opt_state=opt_state,

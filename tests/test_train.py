@@ -1,0 +1,365 @@
+"""Training end to end (SPEC sections 5 and 7): learning in both stages, MAPG without an
+expert, exact resumption after kill -9, the config and checkpoint errors, load_policy,
+the command line and the plots.
+
+One short stage-1 run and one short MACOPO run (module fixtures) serve most tests, on a
+tiny instance distribution; the compiled programs are shared through XLA's persistent
+cache with the subprocesses of the kill-and-resume test.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import chex
+import jax
+import numpy as np
+import pytest
+
+from jaxvrp import (
+    VRPTW,
+    EnvConfig,
+    ModelConfig,
+    PolicyModel,
+    batch_reset,
+    load_policy,
+    make_greedy_policy,
+    random_policy,
+    rollout,
+)
+from jaxvrp.cli import build_parser, config_from_args, main
+from jaxvrp.train import TrainConfig, make_train, read_metrics
+from jaxvrp.train import checkpoint as ckpt
+from jaxvrp.train.plots import plot_runs
+from jaxvrp.train.stages import Stage
+
+# One xdist worker runs this whole module (pyproject: --dist loadgroup), so the module
+# fixtures train once.
+pytestmark = pytest.mark.xdist_group("train")
+
+N, M = 10, 3
+EXPERT_ARGS = [
+    "train", "--stage", "expert", "--preset", "cpu",
+    "--env.num-customers", str(N), "--env.num-vehicles", str(M),
+    "--batch-size", "64", "--iterations", "40", "--chunk-iterations", "10",
+    "--checkpoint-every", "1", "--seed", "0",
+]  # fmt: skip
+MACOPO_OVERRIDES = {"k2_range": (3, 4), "iterations": 30, "seed": 4}
+
+
+def _config(args, out):
+    return config_from_args(build_parser().parse_args([*args, "--out", str(out)]))
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    """XLA's persistent compilation cache, shared with the subprocesses below."""
+    path = tmp_path_factory.mktemp("xla-cache")
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    yield path
+    jax.config.update("jax_compilation_cache_dir", before)
+
+
+@pytest.fixture(scope="module")
+def expert_run(tmp_path_factory, cache_dir):
+    out = tmp_path_factory.mktemp("runs") / "expert"
+    config = _config(EXPERT_ARGS, out)
+    trainer = make_train(config)
+    initial = trainer.init_state().params
+    final = trainer.run(out, progress=False)
+    return out, config, initial, final
+
+
+@pytest.fixture(scope="module")
+def macopo_run(expert_run):
+    expert_dir, expert_config, _, _ = expert_run
+    out = expert_dir.parent / "macopo"
+    config = TrainConfig(**{**expert_config.__dict__, "stage": "macopo", **MACOPO_OVERRIDES})
+    make_train(config, expert_dir).run(out, progress=False)
+    return out, config
+
+
+@pytest.fixture(scope="module")
+def eval_fns():
+    """Greedy rollouts of a parameter set (one compile) and of the random policy on the
+    same 256 fixed instances, FO view."""
+    env_config = EnvConfig(num_customers=N, num_vehicles=M)
+    env = VRPTW(env_config)
+    model = PolicyModel.create(ModelConfig.small(variant="fast"), env_config)
+    states, timesteps = batch_reset(env, jax.random.key(99), 256, M - 1, N)
+
+    @jax.jit
+    def greedy(params):
+        policy = make_greedy_policy(model, params, record_logits=False)
+        final, _, _ = rollout(
+            env, policy, jax.random.key(0), states, timesteps, policy.init_carry(states)
+        )
+        return final.total_reward.mean()
+
+    @jax.jit
+    def random():
+        final, _, _ = rollout(env, random_policy, jax.random.key(0), states, timesteps)
+        return final.total_reward.mean()
+
+    return greedy, random
+
+
+# ---------------------------------------------------------------- learning
+
+
+def test_stage1_raises_the_greedy_reward_above_its_start_and_the_random_policy(
+    expert_run, eval_fns
+):
+    out, config, initial, final = expert_run
+    assert config.model == ModelConfig.small(variant="fast") and config.batch_size == 64
+    greedy, random = eval_fns
+    start, trained, rand = float(greedy(initial)), float(greedy(final.params)), float(random())
+    # On N = 10 the total reward lies in [-10, 10]; 40 iterations of 64 episodes.
+    assert trained > start + 2.0, (start, trained)
+    assert trained > rand + 2.0, (rand, trained)
+    rows = read_metrics(out)
+    assert [r["iteration"] for r in rows] == list(range(1, 41))
+    first, last = (
+        np.mean([r["reward"] for r in rows[:5]]),
+        np.mean([r["reward"] for r in rows[-5:]]),
+    )
+    assert last > first + 1.5
+    assert all(r["beta1"] == 0 for r in rows) and "kl" not in rows[0]
+
+
+def test_stage2_macopo_brings_the_policy_closer_to_the_expert(macopo_run):
+    out, config = macopo_run
+    rows = read_metrics(out)
+    assert len(rows) == config.iterations
+    kl = np.array([r["kl"] for r in rows])
+    assert kl[-5:].mean() < 0.7 * kl[:5].mean(), kl
+    for r in rows:
+        assert 0.0 <= r["expert_mass_outside"] <= 1.0
+        assert r["cross_entropy"] >= r["kl"] - 1e-5  # H(mu~||pi) = KL + H(mu~) >= KL
+        assert np.isfinite([r["loss"], r["beta1"], r["entropy"]]).all()
+    # k2 <= 4 of 10 customers: the expert often prefers a customer the PO view lacks.
+    assert np.mean([r["expert_mass_outside"] for r in rows]) > 0.01
+    beta = np.array([r["beta1"] for r in rows])
+    # beta1 moves against the divergence: up while KL is above the target, down below.
+    steps = np.sign(np.diff(beta))
+    above = kl[:-1] > config.target_divergence
+    assert np.all(steps[above] >= 0) and np.all(steps[~above] <= 0)
+
+
+def test_mapg_never_calls_the_expert_and_macopo_does(monkeypatch):
+    config = TrainConfig.preset(
+        "cpu", "mapg", env=EnvConfig(num_customers=N, num_vehicles=M), batch_size=4
+    )
+    calls = []
+
+    def spy(self, *args):
+        calls.append(self.config.stage)
+        raise AssertionError("the expert was called")
+
+    monkeypatch.setattr(Stage, "expert_log_probs", spy)
+    trainer = make_train(config)
+    assert trainer.stage.expert is None and trainer.expert_params is None
+    state = trainer.init_state()
+    jax.eval_shape(trainer.stage.update, state, None)  # traces one iteration
+    assert calls == []
+    macopo = Stage.create(
+        TrainConfig(**{**config.__dict__, "stage": "macopo"}), trainer.stage.model
+    )
+    with pytest.raises(AssertionError, match="expert was called"):
+        jax.eval_shape(macopo.update, state, state.params)
+    assert calls == ["macopo"]
+
+
+# ---------------------------------------------------------------- resume
+
+
+def _cli(args, cache_dir, **kw):
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache_dir), "JAX_PLATFORMS": "cpu"}
+    cmd = [sys.executable, "-m", "jaxvrp.cli", *args]
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **kw)
+
+
+def test_a_run_killed_mid_run_resumes_to_bit_identical_parameters(expert_run, cache_dir, tmp_path):
+    ref_dir, config, _, final = expert_run
+    out = tmp_path / "killed"
+    args = [*EXPERT_ARGS, "--out", str(out), "--no-progress"]
+    proc = _cli(args, cache_dir)
+    deadline = time.time() + 240
+    while ckpt.latest_iteration(out) is None and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = ckpt.latest_iteration(out)
+    assert killed_at is not None and killed_at < config.iterations
+    # A save cut off half-way leaves a temporary directory: it must be ignored.
+    tmp = out / ckpt.CHECKPOINTS / f"{killed_at + 10}.orbax-checkpoint-tmp-1"
+    tmp.mkdir()
+    (tmp / "junk").write_text("partial")
+    assert ckpt.latest_iteration(out) == killed_at
+    resumed = _cli([*args, "--resume"], cache_dir)
+    log = resumed.communicate(timeout=240)[0].decode()
+    assert resumed.returncode == 0, log
+    params = ckpt.restore_checkpoint(out, jax.eval_shape(make_train(config).init_state)).params
+    chex.assert_trees_all_equal(params, final.params)
+    rows = read_metrics(out)
+    assert [r["iteration"] for r in rows] == list(range(1, config.iterations + 1))
+    ref = read_metrics(ref_dir)
+    assert [r["reward"] for r in rows] == [r["reward"] for r in ref]
+
+
+# ---------------------------------------------------------------- errors
+
+
+def test_bad_config_values_stop_with_the_field_named():
+    env = EnvConfig(num_customers=N, num_vehicles=M)
+    for kwargs, field in [
+        ({"learning_rate": -1e-4}, "learning_rate"),
+        ({"learning_rate": float("nan")}, "learning_rate"),
+        ({"batch_size": 0}, "batch_size"),
+        ({"stage": "ppo"}, "stage"),
+        ({"k1_range": (0, M)}, "k1_range"),
+        ({"k2_range": (0, 3)}, "k2_range"),
+        ({"k2_range": (5, 3)}, "k2_range"),
+        ({"k2_range": (1, N + 1)}, "k2_range"),
+        ({"discount": 0.0}, "discount"),
+        ({"beta1_init": 0.0}, "beta1_init"),
+        ({"divergence": "tv"}, "divergence"),
+        ({"max_grad_norm": -1.0}, "max_grad_norm"),
+    ]:
+        with pytest.raises(ValueError, match=rf"TrainConfig\.{field}"):
+            TrainConfig(env=env, **kwargs)
+    with pytest.raises(ValueError, match="preset"):
+        TrainConfig.preset("gpu")
+
+
+def test_cli_reports_bad_values_before_any_compute(tmp_path, capsys):
+    out = tmp_path / "never"
+    for extra, message in [
+        (["--learning-rate", "-1"], "learning_rate"),
+        (["--k2-range", "0", "5"], "k2_range"),
+        (["--k1-range", "1", "10"], "k1_range"),  # the default M = 10: k1 <= 9
+        (["--model.embed-dim", "30", "--model.num-heads", "4"], "num_heads"),
+        (["--normalize-advantages", "maybe"], "--normalize-advantages"),
+    ]:
+        code = main(["train", "--stage", "mapg", "--out", str(out), *extra])
+        assert code == 2
+        assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_stage2_needs_a_compatible_expert(expert_run, tmp_path):
+    expert_dir, config, _, _ = expert_run
+    macopo = TrainConfig(**{**config.__dict__, "stage": "macopo", "k2_range": (3, 4)})
+    with pytest.raises(ValueError, match="needs the expert"):
+        make_train(macopo)
+    with pytest.raises(ValueError, match="not a directory"):
+        make_train(macopo, tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match=r"no config\.json"):
+        make_train(macopo, tmp_path / "empty")
+    for env_change, field in [
+        ({"num_customers": N + 1}, "num_customers"),
+        ({"num_vehicles": 2}, "num_vehicles"),
+    ]:
+        env = EnvConfig(**{**config.env.__dict__, **env_change})
+        other = TrainConfig(**{**macopo.__dict__, "env": env, "k2_range": (3, 4), "k1_range": None})
+        with pytest.raises(ValueError, match=field):
+            make_train(other, expert_dir)
+    wider = TrainConfig(
+        **{**macopo.__dict__, "model": ModelConfig.small(variant="fast", embed_dim=64)}
+    )
+    with pytest.raises(ValueError, match="embed_dim"):
+        make_train(wider, expert_dir)
+    # A stage-2 run is no expert; a run without a checkpoint has nothing to load.
+    partial = tmp_path / "partial"
+    partial.mkdir()
+    (partial / "config.json").write_text(config.to_json())
+    with pytest.raises(ValueError, match="no complete checkpoint"):
+        make_train(macopo, partial)
+    (partial / "config.json").write_text(macopo.to_json())
+    with pytest.raises(ValueError, match="not an expert"):
+        make_train(macopo, partial)
+    with pytest.raises(ValueError, match="only used by stage"):
+        make_train(config, expert_dir)
+
+
+def test_run_directory_of_another_run_and_corrupt_checkpoints_are_refused(expert_run, tmp_path):
+    expert_dir, config, _, _ = expert_run
+    other = TrainConfig(**{**config.__dict__, "learning_rate": 3e-4, "seed": 5})
+    with pytest.raises(ValueError, match="already holds a run"):
+        make_train(config).run(expert_dir, progress=False)
+    with pytest.raises(ValueError, match="learning_rate, seed"):
+        make_train(other).run(expert_dir, resume=True, progress=False)
+    bad = tmp_path / "bad"
+    shutil.copytree(expert_dir, bad)
+    (bad / "config.json").write_text("{not json")
+    with pytest.raises(ValueError, match="unreadable config"):
+        load_policy(bad)
+    (bad / "config.json").write_text(json.dumps({**config.to_dict(), "lr": 1}))
+    with pytest.raises(ValueError, match="unknown TrainConfig fields"):
+        load_policy(bad)
+    (bad / "config.json").write_text(config.to_json())
+    step = ckpt.latest_iteration(bad)
+    for f in (bad / ckpt.CHECKPOINTS / str(step)).rglob("*"):
+        if f.is_file() and f.stat().st_size > 0 and "METADATA" not in f.name.upper():
+            f.write_bytes(b"\x00garbage" * 4)
+    with pytest.raises(ValueError, match="corrupt"):
+        load_policy(bad)
+    with pytest.raises(ValueError, match="no such run directory"):
+        load_policy(tmp_path / "nowhere")
+
+
+# ---------------------------------------------------------------- outputs
+
+
+def test_load_policy_gives_the_contract_for_every_stage(expert_run, macopo_run):
+    for run_dir, k2 in [(expert_run[0], N), (macopo_run[0], 4)]:
+        env_config, params, apply = load_policy(run_dir)
+        assert isinstance(env_config, EnvConfig) and env_config.K2 == k2
+        env = VRPTW(env_config)
+        _, ts = jax.jit(env.reset, static_argnums=(1, 2))(jax.random.key(0), M - 1, k2)
+        logits, value = jax.jit(apply)(params, ts.observation)
+        chex.assert_shape(logits, (1 + k2,))
+        chex.assert_shape(value, ())
+        chex.assert_tree_all_finite(value)
+    # the expert's final parameters are what it loads
+    chex.assert_trees_all_equal(load_policy(expert_run[0])[1], expert_run[3].params)
+    files = {p.name for p in expert_run[0].iterdir()}
+    assert {"config.json", "run.json", "metrics.jsonl", "checkpoints"} <= files
+    info = json.loads((expert_run[0] / "run.json").read_text())
+    assert info["versions"]["jax"] == jax.__version__ and "git_revision" in info
+
+
+def test_plots_are_written_from_run_directories(expert_run, macopo_run, tmp_path):
+    paths = plot_runs([expert_run[0], macopo_run[0]], tmp_path)
+    assert {p.name for p in paths} == {"reward.png", "beta1.png", "divergence.png"}
+    assert all(p.stat().st_size > 5000 for p in paths)
+    assert main(["plot", str(macopo_run[0]), "--out", str(tmp_path / "cli")]) == 0
+    assert (tmp_path / "cli" / "beta1.png").exists()
+
+
+def test_stage2_batches_sample_k_per_instance_in_the_configured_ranges():
+    config = TrainConfig.preset(
+        "cpu",
+        "mapg",
+        env=EnvConfig(num_customers=N, num_vehicles=M),
+        batch_size=4000,
+        k1_range=(0, 2),
+        k2_range=(2, 5),
+    )
+    stage = Stage.create(config)
+    k1, k2 = jax.jit(stage.sample_ks)(jax.random.key(0))
+    assert set(np.unique(k1)) == {0, 1, 2} and set(np.unique(k2)) == {2, 3, 4, 5}
+    assert stage.env.config.K1 == 2 and stage.env.config.K2 == 5  # buffers: largest k
+    policy1 = TrainConfig.preset("paper", "macopo", k1_range=(1, 9), k2_range=(50, 50))
+    assert policy1.ks == ((1, 9), (50, 50))
+    assert TrainConfig.preset("paper", "macopo").ks == ((9, 9), (10, 50))  # policy 2
+    assert TrainConfig.preset("paper", "expert").ks == ((9, 9), (50, 50))
