@@ -208,7 +208,7 @@ class Stage:
 
 def episode_metrics(final, traj) -> dict[str, jax.Array]:
     """Batch means of the episode outcomes: total reward, served / late / expired
-    customers, live decisions, invalid actions."""
+    customers, live decisions (and the longest episode's), invalid actions."""
     status = final.status
     count = lambda code: jnp.mean(jnp.sum(status == code, axis=-1).astype(jnp.float32))  # noqa: E731
     return {
@@ -217,6 +217,8 @@ def episode_metrics(final, traj) -> dict[str, jax.Array]:
         "late": count(LATE),
         "expired": count(EXPIRED),
         "decisions": jnp.mean(jnp.sum(traj.valid, axis=-1).astype(jnp.float32)),
+        # the rollout's scan does work up to the batch's longest episode
+        "max_decisions": jnp.max(jnp.sum(traj.valid, axis=-1)).astype(jnp.float32),
         "invalid_actions": jnp.mean(
             jnp.sum(traj.invalid_action & traj.valid, -1).astype(jnp.float32)
         ),

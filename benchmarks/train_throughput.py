@@ -1,0 +1,248 @@
+"""Training throughput: instances per second of full training iterations of each stage,
+against the PyTorch anchor (RL4CO's AttentionModel, `rl4co_anchor.py`) run one after
+the other on the same host.
+
+A full iteration is what `Stage.update` does: the sampling rollout (the shared
+`rollout`, one `lax.scan` of `max_steps` decisions; the scan skips its remaining steps
+once every episode of the batch has ended), the frozen expert's forward on the FO view
+(MACOPO), the forward and backward of the loss through `PolicyModel.apply_batch`, and
+the optimiser updates of the parameters and of log beta1. Measured per stage (expert,
+macopo, mapg) and model (`default`: `ModelConfig()` resolved, i.e. `fast` on CPU;
+`cpu`: the `cpu` preset's small model) at batch 512, N=50, M=10; stage 2 with k1 = 9,
+k2 = 20. Every figure states the live decisions per episode and the scanned steps (the
+batch's longest episode): episode lengths depend on the policy, so `--trained DIR` (an
+expert run directory of the `cpu` preset) gives the `cpu` model trained parameters (for
+all three stages: its PO policy starts from the expert's parameters); without trained
+parameters the lengths are those of a fresh policy.
+
+Compile time (trace + XLA compile of one jitted chunk of `--chunk` iterations) is
+reported apart from the steady time (best of `--repeats` calls of the compiled chunk
+after a warm-up call). GFLOP/s: an estimate of the useful work from XLA's per-decision
+counts (`jaxvrp.policy.cost.policy_flops`) times the live decisions (rollout; forward
+of the trained view, and of the FO critic view in stage 2; backward = 2 x forward; the
+expert's forward), over the matmul peak `jit(a @ b)` measured in the same run.
+
+    python benchmarks/train_throughput.py                     # writes results/train_throughput.*
+    python benchmarks/train_throughput.py --trained runs/cpu-expert --no-anchor
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import RESULTS, machine_info, markdown_table, run_worker, timed, write_results
+
+N, M, PO_K2 = 50, 10, 20
+STAGES = ("expert", "macopo", "mapg")
+MODELS = ("default", "cpu")
+
+
+def _log(msg: str) -> None:
+    print(f"[train_throughput] {msg}", file=sys.stderr, flush=True)
+
+
+def matmul_peak(n: int = 2048, repeats: int = 5) -> float:
+    import jax
+    import jax.numpy as jnp
+
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    b = jax.random.normal(jax.random.key(1), (n, n), jnp.float32)
+    _, best, _ = timed(jax.jit(lambda a, b: a @ b), a, b, repeats=repeats)
+    return 2 * n**3 / best / 1e9
+
+
+def stage_config(model_name: str, stage: str, batch: int):
+    from jaxvrp import ModelConfig
+    from jaxvrp.train import TrainConfig
+
+    base = TrainConfig.preset("cpu" if model_name == "cpu" else "paper", stage)
+    model = base.model if model_name == "cpu" else ModelConfig()
+    k2 = None if stage == "expert" else (PO_K2, PO_K2)
+    return TrainConfig(**{**base.__dict__, "model": model, "batch_size": batch, "k2_range": k2})
+
+
+def useful_flops(model, params, stage: str, live: float, batch: int) -> float:
+    """Estimated FLOPs of one iteration (see the module docstring)."""
+    from jaxvrp import EnvConfig
+    from jaxvrp.policy.cost import policy_flops
+
+    f = policy_flops(model, params, EnvConfig(max_k2=N if stage == "expert" else PO_K2))
+    view = f["decision_fo"] if stage == "expert" else f["decision_po"]
+    cache = f["episode_cache"]
+    rollout = cache + live * view
+    forward = cache + live * (view + (0.0 if stage == "expert" else f["decision_fo"]))
+    expert = cache + live * f["decision_fo"] if stage == "macopo" else 0.0
+    return batch * (rollout + 3 * forward + expert)
+
+
+def measure(model_name: str, stage: str, args, trained) -> dict:
+    import jax
+
+    from jaxvrp.train.stages import Stage
+
+    config = stage_config(model_name, stage, args.batch)
+    expert_stage = Stage.create(stage_config(model_name, "expert", args.batch))
+    stage_obj = Stage.create(config, expert_stage.model)
+    init_params = trained if (trained is not None and model_name == "cpu") else None
+    state = stage_obj.init(jax.random.key(0), init_params)
+    expert_params = None
+    if stage == "macopo":
+        expert_params = (
+            init_params if init_params is not None else expert_stage.init(jax.random.key(1)).params
+        )
+    chunk = jax.jit(stage_obj.run_chunk, static_argnums=2)
+    t0 = time.perf_counter()
+    compiled = chunk.lower(state, expert_params, args.chunk).compile()
+    compile_s = time.perf_counter() - t0
+    first, best, (state, metrics) = timed(compiled, state, expert_params, repeats=args.repeats)
+    live = float(metrics["decisions"].mean())
+    scanned = float(metrics["max_decisions"].mean())
+    per_iter = best / args.chunk
+    flops = useful_flops(stage_obj.model, state.params, stage, live, args.batch)
+    row = {
+        "model": model_name,
+        "variant": stage_obj.model.model_config.variant,
+        "embed_dim": stage_obj.model.model_config.embed_dim,
+        "params": stage_obj.model.num_params(state.params),
+        "stage": stage,
+        "trained_params": init_params is not None,
+        "batch": args.batch,
+        "k": "(9, 50)" if stage == "expert" else f"(9, {PO_K2})",
+        "live_decisions": live,
+        "scanned_steps": scanned,
+        "max_steps": config.stage_env.max_steps,
+        "compile_s": compile_s,
+        "first_call_s": first,
+        "s_per_iteration": per_iter,
+        "instances_per_s": args.batch / per_iter,
+        "gflop_per_iteration": flops / 1e9,
+        "gflops": flops / per_iter / 1e9,
+        "reward": float(metrics["reward"].mean()),
+    }
+    _log(
+        f"{model_name} {stage}: {row['instances_per_s']:.0f} inst/s "
+        f"({per_iter:.2f} s/it, compile {compile_s:.1f} s, live {live:.1f}, scanned {scanned:.0f})"
+    )
+    return row
+
+
+def worker(args) -> dict:
+    import jax
+
+    trained = None
+    if args.trained:
+        from jaxvrp import load_policy
+
+        trained = load_policy(args.trained)[1]
+        _log(f"trained cpu-model parameters from {args.trained}")
+    peak_first = matmul_peak()
+    rows = [measure(m, s, args, trained) for m in args.models for s in args.stages]
+    peak = max(peak_first, matmul_peak())
+    for r in rows:
+        r["pct_peak"] = 100 * r["gflops"] / peak
+    return {
+        "machine": machine_info(),
+        "peak_gflops": peak,
+        "rows": rows,
+        "devices": len(jax.devices()),
+    }
+
+
+def render(res: dict, anchor: dict | None) -> str:
+    m = res["machine"]
+    rate = anchor["instances_per_s"] if anchor else None
+    headers = [
+        "model", "stage", "k", "params", "live decisions / scanned steps", "inst/s",
+        "s/iteration", "x RL4CO", "compile s", "GFLOP/s (est.)", "% of peak",
+    ]  # fmt: skip
+    rows = [
+        [
+            f"{r['model']} ({r['variant']}, D={r['embed_dim']})",
+            r["stage"],
+            r["k"],
+            r["params"],
+            f"{r['live_decisions']:.1f} / {r['scanned_steps']:.0f} of {r['max_steps']}"
+            + ("" if r["trained_params"] else " (fresh params)"),
+            r["instances_per_s"],
+            r["s_per_iteration"],
+            "-" if rate is None else f"{r['instances_per_s'] / rate:.2f}",
+            r["compile_s"],
+            r["gflops"],
+            r["pct_peak"],
+        ]
+        for r in res["rows"]
+    ]
+    text = (
+        f"CPU: {m['cpu']} ({m['cpu_count']} cores), jax {m['jax']} on {m['backend']}, "
+        f"{res['devices']} device(s), XLA's default threads (2). N={N}, M={M}, batch "
+        f"{res['rows'][0]['batch'] if res['rows'] else '-'}. Matmul peak in this run: "
+        f"{res['peak_gflops']:.1f} GFLOP/s.\n\n" + markdown_table(headers, rows)
+    )
+    if anchor:
+        text += (
+            f"\n\nAnchor, run right after in its own venv: RL4CO {anchor.get('versions', {})}"
+            f" AttentionModel on CVRPTW-{anchor.get('num_loc', N)}, batch "
+            f"{anchor.get('batch', 512)}, {anchor.get('threads')} torch threads: "
+            f"**{rate:.1f} instances/s** (best step {anchor['step_s_best']:.2f} s, median "
+            f"{anchor['step_s_median']:.2f} s; {anchor.get('episode_steps')} decoding steps)."
+        )
+    return text
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--batch", type=int, default=512)
+    p.add_argument("--chunk", type=int, default=2, help="iterations per jitted chunk")
+    p.add_argument("--repeats", type=int, default=2, help="timed chunk calls (best counts)")
+    p.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS)
+    p.add_argument("--stages", nargs="+", default=list(STAGES), choices=STAGES)
+    p.add_argument("--trained", type=Path, help="cpu-preset expert run directory")
+    p.add_argument("--no-anchor", action="store_true", help="skip the RL4CO anchor")
+    p.add_argument("--anchor-steps", type=int, default=5)
+    p.add_argument("--out", type=Path, default=RESULTS)
+    args = p.parse_args()
+    if args.worker:
+        print(json.dumps(worker(args)))
+        return
+    t0 = time.perf_counter()
+    extra = [
+        "--batch", str(args.batch), "--chunk", str(args.chunk), "--repeats", str(args.repeats),
+        "--models", *args.models, "--stages", *args.stages,
+    ]  # fmt: skip
+    if args.trained:
+        extra += ["--trained", str(args.trained)]
+    res = run_worker(__file__, "2-threads", extra)
+    anchor = None
+    if not args.no_anchor:
+        _log("RL4CO anchor ...")
+        cmd = [sys.executable, str(Path(__file__).with_name("rl4co_anchor.py"))]
+        cmd += [
+            "--steps",
+            str(args.anchor_steps),
+            "--batch",
+            str(args.batch),
+            "--out",
+            str(args.out),
+        ]
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise RuntimeError(f"rl4co_anchor failed:\n{proc.stderr[-3000:]}")
+        anchor = json.loads(proc.stdout.strip().splitlines()[-1])
+    text = (
+        render(res, anchor)
+        + f"\n\nTotal benchmark time: {(time.perf_counter() - t0) / 60:.1f} min."
+    )
+    path = write_results("train_throughput", {"jaxvrp": res, "anchor": anchor}, text, args.out)
+    print(text)
+    print(f"\nwrote {path} and {path.with_suffix('.md')}")
+
+
+if __name__ == "__main__":
+    main()
