@@ -23,10 +23,9 @@ SETUPS = {
 }
 
 
-def machine_info() -> dict:
-    """CPU model, core count, versions: stated next to every figure."""
-    import jax
-
+def cpu_facts() -> dict:
+    """CPU model, core counts and Python version, from /proc/cpuinfo (imports no jax, so
+    the PyTorch anchor's worker can use it too)."""
     cpu = platform.processor() or "unknown"
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -40,6 +39,15 @@ def machine_info() -> dict:
         "cpu_count": os.cpu_count(),
         "affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
         "python": platform.python_version(),
+    }
+
+
+def machine_info() -> dict:
+    """CPU model, core count, versions: stated next to every figure."""
+    import jax
+
+    return {
+        **cpu_facts(),
         "jax": jax.__version__,
         "backend": jax.default_backend(),
         "devices": [str(d) for d in jax.devices()],

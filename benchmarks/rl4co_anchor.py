@@ -44,7 +44,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RESULTS, markdown_table, write_results
+from common import RESULTS, cpu_facts, markdown_table, write_results
 
 NAME = "rl4co_anchor"
 REQUIREMENTS = ["torch==2.13.0", "rl4co==0.7.0"]
@@ -57,24 +57,6 @@ BASELINE = "exponential"
 
 def _log(msg: str) -> None:
     print(f"[rl4co_anchor] {msg}", file=sys.stderr, flush=True)
-
-
-def cpu_facts() -> dict:
-    """CPU model and core counts, from /proc/cpuinfo (no jax, unlike common.machine_info)."""
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "cpu": cpu,
-        "cpu_count": os.cpu_count(),
-        "affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-        "python": platform.python_version(),
-    }
 
 
 # ---------------------------------------------------------------------------- venv setup

@@ -132,10 +132,11 @@ def run_info(expert_dir: str | None) -> dict[str, Any]:
 def _manager(run_dir: Path, read_only: bool = False):
     import orbax.checkpoint as ocp
 
+    # Readers use a manager that creates and cleans up nothing (orbax's read_only mode
+    # does the same but logs warnings about the options it overrides).
     options = ocp.CheckpointManagerOptions(
-        max_to_keep=2,
+        max_to_keep=None if read_only else 2,
         create=not read_only,
-        read_only=read_only,
         enable_async_checkpointing=False,
         cleanup_tmp_directories=not read_only,
     )

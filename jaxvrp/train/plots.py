@@ -61,34 +61,28 @@ def plot_runs(run_dirs: list[str | os.PathLike], out_dir: str | os.PathLike) -> 
         y = np.array([r.get(key, np.nan) for r in rows], float)
         return x, smooth(y, max(1, len(rows) // 100))
 
-    fig, ax = plt.subplots(figsize=(7, 4.2))
-    for d, config, rows in runs:
-        ax.plot(*series(rows, "reward"), label=_label(d, config))
-    ax.set_xlabel("training instances")
-    ax.set_ylabel("mean episode reward (sampled actions)")
-    ax.set_title("Training reward (cf. the paper's Fig. 2)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    written.append(out / "reward.png")
-    fig.savefig(written[-1], dpi=120)
-    plt.close(fig)
-
-    macopo = [r for r in runs if r[1].stage == "macopo"]
-    if macopo:
+    def line_figure(runs, key, ylabel, title, name):
         fig, ax = plt.subplots(figsize=(7, 4.2))
-        for d, config, rows in macopo:
-            ax.plot(*series(rows, "beta1"), label=_label(d, config))
+        for d, config, rows in runs:
+            ax.plot(*series(rows, key), label=_label(d, config))
         ax.set_xlabel("training instances")
-        ax.set_ylabel("beta1")
-        ax.set_title("Divergence weight beta1 (cf. the paper's Fig. 3)")
+        ax.set_ylabel(ylabel)
+        ax.set_title(title)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         fig.tight_layout()
-        written.append(out / "beta1.png")
+        written.append(out / name)
         fig.savefig(written[-1], dpi=120)
         plt.close(fig)
 
+    reward_label = "mean episode reward (sampled actions)"
+    line_figure(
+        runs, "reward", reward_label, "Training reward (cf. the paper's Fig. 2)", "reward.png"
+    )
+    macopo = [r for r in runs if r[1].stage == "macopo"]
+    if macopo:
+        title = "Divergence weight beta1 (cf. the paper's Fig. 3)"
+        line_figure(macopo, "beta1", "beta1", title, "beta1.png")
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
         for d, config, rows in macopo:
             label = _label(d, config)
