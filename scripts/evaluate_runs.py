@@ -1,0 +1,103 @@
+"""Greedy evaluation of trained runs and of the heuristics on one fixed set of instances
+(95% confidence intervals): the learning result of a training run.
+
+Each run is evaluated with the view it was trained for (its largest k); the heuristics
+with the full view and with every k2 of the runs.
+
+    python scripts/evaluate_runs.py RUN_DIR [RUN_DIR ...] [--instances 1000] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from jaxvrp import VRPTW, EnvConfig, ModelPolicy, PolicyModel, heuristic_policies, load_policy
+from jaxvrp import rollout as shared_rollout
+from jaxvrp.train.checkpoint import read_config
+
+
+def evaluate(env: VRPTW, policy, instances, k1: int, k2: int, carry_fn=None) -> np.ndarray:
+    """Total reward [I] of `policy` on `instances` [I] with view (k1, k2), one jitted
+    rollout over the whole set."""
+
+    def run(instances):
+        states, timesteps = jax.vmap(env.init, in_axes=(0, None, None))(instances, k1, k2)
+        carry = None if carry_fn is None else carry_fn(states)
+        final, _, _ = shared_rollout(env, policy, jax.random.key(0), states, timesteps, carry)
+        return final.total_reward
+
+    return np.asarray(jax.jit(run)(instances))
+
+
+def mean_ci(x: np.ndarray) -> tuple[float, float]:
+    """Mean and the half-width of its 95% confidence interval (normal approximation)."""
+    return float(np.mean(x)), float(1.96 * np.std(x, ddof=1) / math.sqrt(len(x)))
+
+
+def evaluate_runs(runs: list[tuple[str, Path]], num_instances: int, seed: int = 12345):
+    """Rows {policy, view, mean, ci95} for the named runs and the heuristics, on
+    `num_instances` instances of the runs' generator drawn from `seed`."""
+    configs = [read_config(d) for _, d in runs]
+    env_cfg = EnvConfig(**{**configs[0].env.__dict__, "max_k1": None, "max_k2": None})
+    n, m = env_cfg.num_customers, env_cfg.num_vehicles
+    keys = jax.random.split(jax.random.key(seed), num_instances)
+    instances = jax.jit(jax.vmap(VRPTW(env_cfg).generate))(keys)
+    jobs, views = [], {n}
+    for (label, run_dir), config in zip(runs, configs, strict=True):
+        cfg, params, _ = load_policy(run_dir)
+        model = PolicyModel.create(config.model, cfg)
+        policy = ModelPolicy(model, params, greedy=True, record_logits=False)
+        k1, k2 = cfg.K1, cfg.K2
+        views.add(k2)
+        jobs.append((label, VRPTW(cfg), policy, k1, k2, policy.init_carry))
+    for k2 in sorted(views, reverse=True):
+        env = VRPTW(EnvConfig(**{**env_cfg.__dict__, "max_k2": k2}))
+        jobs += [
+            (name, env, p, m - 1, k2, None) for name, p in heuristic_policies(env.config).items()
+        ]
+    rows = []
+    for label, env, policy, k1, k2, carry_fn in tqdm(jobs, desc="evaluate", unit="policy"):
+        mean, half = mean_ci(evaluate(env, policy, instances, k1, k2, carry_fn))
+        rows.append({"policy": label, "view": f"k=({k1}, {k2})", "mean": mean, "ci95": half})
+    return rows
+
+
+def markdown(rows) -> str:
+    lines = ["| policy | view (k1, k2) | mean total reward | 95% CI |", "|---|---|---|---|"]
+    lines += [
+        f"| {r['policy']} | {r['view']} | {r['mean']:.2f} | +-{r['ci95']:.2f} |" for r in rows
+    ]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("runs", nargs="+", type=Path)
+    p.add_argument("--instances", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=12345, help="of the fixed instance set")
+    p.add_argument("--out", type=Path, help="write the rows as JSON here (and .md beside)")
+    args = p.parse_args()
+    runs = [(f"{read_config(d).stage} ({d.name})", d) for d in args.runs]
+    rows = evaluate_runs(runs, args.instances, args.seed)
+    text = markdown(rows)
+    print(text)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(
+            json.dumps({"instances": args.instances, "seed": args.seed, "rows": rows}, indent=2)
+        )
+        args.out.with_suffix(".md").write_text(
+            f"Greedy decoding, {args.instances} instances (seed {args.seed}).\n\n{text}\n"
+        )
+
+
+if __name__ == "__main__":
+    sys.exit(main())
