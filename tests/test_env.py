@@ -95,6 +95,74 @@ def test_hand_worked_episode(tiny_env, tiny_instance, jit):
     chex.assert_trees_all_equal(before, state)
 
 
+def test_hand_worked_episode_with_per_vehicle_and_per_node_speeds(tiny_instance):
+    """Travel time is dist / speed[acting vehicle, destination node].
+
+    A fleet with factors (0.5, 2) and no noise (what `speed_factors=(0.5, 2.0)`,
+    `speed_std=0` draw): speed[0] = 0.5 and speed[1] = 2 for every node; on top,
+    speed[1, depot] = 4 and speed[0, customer 3] = 2.5. Every customer is known at t = 0.
+    step | vehicle: from -> to | km | speed        | arrival    | service    | free at
+    1    | v0: depot -> 1      | 5  | 0.5          | 0 + 10     | 10..15     | 15
+    2    | v1: depot -> 2      | 10 | 2            | 0 + 5 <= 8 | 5..8       | 8
+    3    | v1: 2 -> depot      | 10 | 4 (node 0)   | 8 + 2.5    |            | 10.5
+    4    | v1: depot -> 4      | 4  | 2            | 10.5 + 2   | 12.5..17.5 | 17.5
+    5    | v0: 1 -> 3          | 5  | 2.5 (node 3) | 15 + 2     | 17..21     | 21
+    After step 5 nothing is open: the end, with the clock moved on to v1 at 17.5. At
+    speed 1 customer 2 would be late (10 > 8); speeds read by the source node would
+    give 13 (step 3), 11.5 (step 4) and a late 25 at customer 3 (step 5).
+    """
+    env = VRPTW(TINY_CONFIG)
+    speed = jnp.asarray([[0.5] * 5, [2.0] * 5]).at[1, 0].set(4.0).at[0, 3].set(2.5)
+    inst = tiny_instance.replace(speed=speed, reveal=jnp.zeros(4))
+    state, ts = env.init(inst, 1, 4)
+    seen = []
+    for node in (1, 2, 0, 4, 3):
+        state, ts = env.step(state, node)
+        avail = np.asarray(state.vehicle_avail).tolist()
+        seen.append((float(state.time), int(state.vehicle), float(ts.reward), avail))
+    assert seen == [
+        (0.0, 1, 1.0, [15.0, 0.0]),  # v0 served 1 at 10..15; v1 acts at t = 0
+        (8.0, 1, 1.0, [15.0, 8.0]),  # v1 on time at 2: arrival 5
+        (10.5, 1, 0.0, [15.0, 10.5]),  # back at the depot at 10.5
+        (15.0, 0, 1.0, [15.0, 17.5]),  # 4 served 12.5..17.5; v0 acts at 15
+        (17.5, 1, 1.0, [21.0, 17.5]),  # 3 served 17..21; the end (the clock moved on)
+    ]
+    assert bool(ts.done) and np.asarray(state.status).tolist() == [SERVED] * 4
+    assert np.asarray(state.vehicle_node).tolist() == [3, 4]
+
+
+@pytest.mark.parametrize("reveal", [100.0, 250.0])
+def test_request_revealed_at_or_after_the_horizon_never_appears_and_expires_at_the_end(
+    tiny_env, tiny_instance, reveal
+):
+    """Customers 3 and 4 are revealed at H = 100 or later: vehicles waiting for them at
+    the depot are free at the reveal, >= H, so they are done; the episode ends with
+    both still hidden, and they expire then."""
+    inst = tiny_instance.replace(reveal=jnp.asarray([0.0, 0.0, reveal, reveal]))
+    state, ts = tiny_env.init(inst, 1, 4)
+    assert np.asarray(state.status).tolist() == [PENDING, PENDING, HIDDEN, HIDDEN]
+    views = [ts.observation.customer_nodes]
+    state, ts = tiny_env.step(state, 1)  # v0: served 10..15: +1; v1 acts at t = 0
+    views.append(ts.observation.customer_nodes)
+    state, ts = tiny_env.step(state, 0)  # v1 waits at the depot until the reveal: done
+    views.append(ts.observation.customer_nodes)
+    assert np.asarray(state.vehicle_done).tolist() == [False, True]
+    assert np.asarray(state.vehicle_avail).tolist() == [15.0, reveal]
+    # The clock moves to v0 at 15: customer 2 (due 8) expires.
+    assert (float(state.time), int(state.vehicle), float(ts.reward)) == (15.0, 0, -1.0)
+    state, ts = tiny_env.step(state, 0)  # v0 back at the depot at 20
+    assert (float(state.time), int(state.vehicle), bool(ts.done)) == (20.0, 0, False)
+    views.append(ts.observation.customer_nodes)
+    assert not np.isin(np.asarray(views), [3, 4]).any()  # never observed
+    state, ts = tiny_env.step(state, 0)  # v0 waits too: done; 3 and 4 expire unrevealed
+    assert bool(ts.done) and float(ts.reward) == -2.0
+    assert np.asarray(state.vehicle_done).tolist() == [True, True]
+    assert np.asarray(state.vehicle_avail).tolist() == [reveal, reveal]
+    assert np.asarray(state.status).tolist() == [SERVED, EXPIRED, EXPIRED, EXPIRED]
+    assert float(state.time) == 20.0 and float(state.total_reward) == -2.0
+    assert int(state.step_count) == 4
+
+
 def test_end_of_episode_penalties_when_every_vehicle_is_done(tiny_env, tiny_instance):
     """Vehicles that finish at the depot leave the open customers to expire at the end."""
     state, ts = tiny_env.init(tiny_instance, 1, 4)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import chex
@@ -89,6 +90,56 @@ def both_paths(model, params, state, obs):
     apply, init_cache, apply_cached = jitted(model)
     cache = init_cache(params, state.instance)
     return apply(params, obs), apply_cached(params, cache, obs)
+
+
+@functools.cache
+def training_paths(model):
+    """The training passes over episodes [B, T], jitted: `apply_batch`, and
+    `apply_batch` with a critic view (stage 2 in one pass). (`apply_episode` runs the
+    same per-episode decode as `apply_batch`, without the groups and chunks.)"""
+
+    def pair(params, instances, observations, critic_observations):
+        return model.apply_batch(
+            params, instances, observations, critic_observations=critic_observations
+        )
+
+    return jax.jit(model.apply_batch), jax.jit(pair)
+
+
+def stacked(trees):
+    """A list of B pytrees as one [B, ...] (stacked in NumPy: one op, not B)."""
+    return jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *trees)
+
+
+@functools.cache
+def batched_full_view(config: EnvConfig):
+    """Jitted `observe_full` of a batch of states [B]."""
+    return jax.jit(jax.vmap(VRPTW(config).observe_full))
+
+
+def repeated(tree, steps, axis=0):
+    """`tree` with a new axis of `steps` copies at `axis`."""
+    return jax.tree.map(lambda x: jnp.repeat(jnp.expand_dims(x, axis), steps, axis), tree)
+
+
+@functools.cache
+def loss_and_grad(model):
+    """Jitted value_and_grad of a loss over both paths (`apply`, `apply_cached`): the
+    log-probs of the valid slots, an entropy over all slots and the value squared; its
+    aux output is both paths' (logits, value)."""
+
+    def loss(p, st, obs):
+        cache = model.init_cache(p, st.instance)
+        outs = (model.apply(p, obs), model.apply_cached(p, cache, obs))
+        total = 0.0
+        for logits, value in outs:
+            logp = jax.nn.log_softmax(logits)
+            probs = jnp.exp(logp)
+            entropy = -jnp.sum(jnp.where(obs.action_mask, probs * logp, 0.0))
+            total += jnp.sum(jnp.where(obs.action_mask, logp, 0.0)) + entropy + value**2
+        return total, outs
+
+    return jax.jit(jax.value_and_grad(loss, has_aux=True))
 
 
 # ------------------------------------------------------------------ contract
@@ -230,32 +281,69 @@ def _only_depot_state(env: VRPTW, seed: int):
 
 
 def test_gradients_finite_under_masks_and_when_only_the_depot_is_valid(model_params):
+    """Finite logits, value and gradients (both paths) with padding slots, with only the
+    depot valid, with an empty vehicle buffer (k1 = 0) and with a fully masked action
+    row (not an observation `step` makes: the depot is always valid)."""
     model, params = model_params
     env = VRPTW(ENV)
     state, ts = mid_episode(env, 10)
     depot_state, depot_obs = _only_depot_state(env, 11)
     assert bool(depot_obs.action_mask[0]) and not bool(jnp.any(depot_obs.action_mask[1:]))
-
-    def loss(p, st, obs):
-        cache = model.init_cache(p, st.instance)
-        out = []
-        for logits, value in (model.apply(p, obs), model.apply_cached(p, cache, obs)):
-            logp = jax.nn.log_softmax(logits)
-            # the log-probs of the valid slots, and an entropy over all slots
-            probs = jnp.exp(logp)
-            entropy = -jnp.sum(jnp.where(obs.action_mask, probs * logp, 0.0))
-            out.append(jnp.sum(jnp.where(obs.action_mask, logp, 0.0)) + entropy + value**2)
-        return out[0] + out[1]
-
-    grad_fn = jax.jit(jax.value_and_grad(loss))
-    for st, obs in [(state, ts.observation), (depot_state, depot_obs)]:
-        value, grads = grad_fn(params, st, obs)
-        chex.assert_tree_all_finite((value, grads))
+    no_vehicles = env.observe(state, 0, K2)
+    alone = env.observe(depot_state, 0, K2)  # nothing but the depot to attend to
+    assert not bool(jnp.any(no_vehicles.vehicle_mask)) and bool(jnp.any(no_vehicles.customer_mask))
+    assert not bool(jnp.any(alone.vehicle_mask) or jnp.any(alone.customer_mask))
+    masked = alone.replace(action_mask=jnp.zeros_like(alone.action_mask))
+    cases = [(state, ts.observation), (depot_state, depot_obs), (state, no_vehicles)]
+    cases += [(depot_state, alone), (depot_state, masked)]
+    grad_fn = loss_and_grad(model)
+    for st, obs in cases:
+        (value, outs), grads = grad_fn(params, st, obs)
+        chex.assert_tree_all_finite((value, outs, grads))
         norm = sum(float(jnp.sum(g**2)) for g in jax.tree.leaves(grads))
         assert norm > 0
     for logits, value in both_paths(model, params, depot_state, depot_obs):
         chex.assert_tree_all_finite((logits, value))
         np.testing.assert_array_equal(jax.nn.softmax(logits), jnp.eye(1 + ENV.K2)[0])
+    for logits, value in both_paths(model, params, depot_state, masked):
+        np.testing.assert_array_equal(logits, jnp.full_like(logits, FMIN))
+        chex.assert_tree_all_finite((jax.nn.log_softmax(logits), value))
+
+
+def test_single_vehicle_env_stays_finite(shared_model):
+    """M = 1: the vehicle buffer has no slot at all (K1 = 0). `apply`, `apply_cached` and
+    the training pass (4 decisions, with gradients) give finite logits and values that
+    agree (with the parameters of the ENV model: no weight depends on N, M, K1, K2)."""
+    model, params = shared_model
+    config = dataclasses.replace(ENV, num_vehicles=1, max_k1=None)
+    solo = PolicyModel(model.model_config, config)
+    env = VRPTW(config)
+    state, _ = mid_episode(VRPTW(ENV), 40)  # its instance, with vehicle 0's speeds only
+    inst = state.instance.replace(speed=state.instance.speed[:1])
+    state, ts = jax.jit(env.init, static_argnums=(1, 2))(inst, 0, K2)  # eager: slower
+    obs = ts.observation
+    chex.assert_shape(obs.vehicle_features, (0, 5))
+    episode_obs = repeated(obs, 4)  # [4, ...]: an episode of 4 decisions
+
+    def training_loss(p):
+        logits, values = solo.apply_episode(p, inst, episode_obs)
+        logp = jnp.where(obs.action_mask, jax.nn.log_softmax(logits), 0.0)
+        return jnp.sum(logp) + jnp.sum(values**2), (logits, values)
+
+    def run(p):
+        cache = solo.init_cache(p, inst)
+        paths = (solo.apply(p, obs), solo.apply_cached(p, cache, obs))
+        return paths, jax.value_and_grad(training_loss, has_aux=True)(p)
+
+    paths, ((value, episode), grads) = jax.jit(run)(params)
+    chex.assert_tree_all_finite((paths, value, episode, grads))
+    assert sum(float(jnp.sum(g**2)) for g in jax.tree.leaves(grads)) > 0
+    (la, va), (lc, vc) = paths
+    np.testing.assert_array_equal(la == FMIN, ~obs.action_mask)
+    assert bool(jnp.any(obs.action_mask[1:]))  # customers to score, not just the depot
+    for logits, value in [(lc, vc), (episode[0][0], episode[1][0])]:
+        np.testing.assert_allclose(logits, la, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(value, va, rtol=1e-5, atol=1e-5)
 
 
 def test_padding_slot_contents_do_not_change_the_output(model_params):
@@ -278,6 +366,17 @@ def test_padding_slot_contents_do_not_change_the_output(model_params):
     clean = both_paths(model, params, state, obs)
     dirty = both_paths(model, params, state, junk)
     chex.assert_trees_all_equal(clean, dirty)
+    # Not even NaN or inf (0 * NaN would be NaN): empty slots are zeroed before any layer.
+    bad = jnp.asarray([jnp.nan, jnp.inf, -jnp.inf])
+    nonfinite = junk.replace(
+        customer_features=jnp.where(
+            obs.customer_mask[:, None], obs.customer_features, jnp.resize(bad, (8,))
+        ),
+        vehicle_features=jnp.where(
+            obs.vehicle_mask[:, None], obs.vehicle_features, jnp.resize(bad[::-1], (5,))
+        ),
+    )
+    chex.assert_trees_all_equal(both_paths(model, params, state, nonfinite), clean)
 
 
 def test_padding_slots_equal_a_sliced_buffer(model_params):
@@ -325,6 +424,7 @@ def test_unobserved_customers_and_vehicles_leave_po_logits_bit_identical(model_p
     model, params = model_params
     env = VRPTW(ENV)
     checked = 0
+    pairs = []  # ((state, view), (changed state, its view)) for the training path below
     for seed in range(16, 24):
         state, ts = mid_episode(env, seed)
         if bool(state.done):
@@ -357,10 +457,26 @@ def test_unobserved_customers_and_vehicles_leave_po_logits_bit_identical(model_p
         for changed in variants:
             _assert_same_view(env, state, changed)
             # The cache is rebuilt from the changed instance: it holds the change.
-            out = both_paths(model, params, changed, env.observe(changed, K1, K2))
+            view = env.observe(changed, K1, K2)
+            out = both_paths(model, params, changed, view)
             chex.assert_trees_all_equal(out, ref)
+            pairs.append(((state, obs), (changed, view)))
             checked += 1
     assert checked >= 20
+
+    # The training path, with its own kernels (matrix products over the decisions of an
+    # episode), on the same changes: episodes of 4 decisions. Stage 2's one pass also
+    # takes each state's FO view for the critic, which does see the change: the PO
+    # logits must not (with a shared trunk both views share the trunk's products).
+    def inputs(states_and_views):
+        states, views = (stacked(x) for x in zip(*states_and_views, strict=True))
+        fo = batched_full_view(ENV)(states)
+        return states.instance, repeated(views, 4, axis=1), repeated(fo, 4, axis=1)
+
+    ref, out = (inputs(x) for x in zip(*pairs, strict=True))
+    batch, pair = training_paths(model)
+    chex.assert_trees_all_equal(batch(params, *out[:2]), batch(params, *ref[:2]))
+    chex.assert_trees_all_equal(pair(params, *out)[0], pair(params, *ref)[0])
 
 
 def test_observed_customers_and_vehicles_change_the_logits(model_params):
@@ -445,7 +561,7 @@ def test_episode_and_batch_paths_equal_apply_and_skip_ended_chunks(shared_model)
     episode = jax.jit(jax.vmap(model.apply_episode, in_axes=(None, 0, 0)))(
         params, states.instance, obs
     )
-    chex.assert_trees_all_close(episode, per_step, rtol=1e-4, atol=1e-4)
+    chex.assert_trees_all_close(episode, per_step, rtol=1e-5, atol=1e-5)
 
     # Two groups of 2 episodes, sorted by length: each group runs its chunks up to its
     # own longest episode; the outputs of the steps it skipped are 0.
@@ -459,8 +575,8 @@ def test_episode_and_batch_paths_equal_apply_and_skip_ended_chunks(shared_model)
         ran[members, : -(-lengths[members].max() // chunk) * chunk] = True
     assert not ran.all() and not ran[order[2:]].any(axis=0).all()  # groups skipped steps
     assert bool(jnp.all(logits[~ran] == 0)) and bool(jnp.all(values[~ran] == 0))
-    np.testing.assert_allclose(logits[ran], per_step[0][ran], rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(values[ran], per_step[1][ran], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(logits[ran], per_step[0][ran], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(values[ran], per_step[1][ran], rtol=1e-5, atol=1e-5)
 
     # Stage 2 in one pass: the logits of the PO view, the values of the FO view.
     def pair(p):
@@ -468,8 +584,8 @@ def test_episode_and_batch_paths_equal_apply_and_skip_ended_chunks(shared_model)
 
     logits, values = jax.jit(pair)(params)
     live_np = np.asarray(live)
-    np.testing.assert_allclose(logits[live_np], per_step[0][live_np], rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(values[live_np], per_step_full[1][live_np], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(logits[live_np], per_step[0][live_np], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(values[live_np], per_step_full[1][live_np], rtol=1e-5, atol=1e-5)
 
     def loss(p):
         logits, values = pair(p)
@@ -502,8 +618,10 @@ def test_unshared_critic_has_its_own_trunk():
         return model.apply_batch(p, instances, po, critic_observations=fo)
 
     logits, values = jax.jit(pair)(params)
-    np.testing.assert_allclose(logits[0, 0], model.apply(params, ts.observation)[0], atol=1e-4)
-    np.testing.assert_allclose(values[0, 0], model.apply(params, obs)[1], atol=1e-4)
+    np.testing.assert_allclose(
+        logits[0, 0], model.apply(params, ts.observation)[0], rtol=1e-5, atol=1e-5
+    )
+    np.testing.assert_allclose(values[0, 0], model.apply(params, obs)[1], rtol=1e-5, atol=1e-5)
     shared = PolicyModel.create(ModelConfig.small(variant="fast"), ENV)
     p_shared = shared.init(jax.random.key(29))
     assert set(p_shared) == {"actor", "value_head"}
@@ -544,13 +662,19 @@ def test_greedy_rollout_takes_the_argmax_and_fo_view_sees_every_customer(shared_
         )
 
 
-def test_sampling_rollout_only_takes_valid_actions(shared_model):
+def test_sampling_rollout_takes_valid_actions_and_records_zeros_after_the_end(shared_model):
     model, params = shared_model
     env = VRPTW(ENV)
     states, tss = batch_reset(env, jax.random.key(32), 16, K1, K2)
     pol = make_sampling_policy(model, params)
     traj = model_rollout(env, pol, 1, states, tss)
     assert not bool(jnp.any(traj.invalid_action))
+    # Episodes that ended while others went on record zeros, as after the batch's end.
+    valid = np.asarray(traj.valid)
+    assert (~valid & valid.any(axis=0)).any()
+    for name, leaf in traj.info.items():
+        assert not np.asarray(leaf)[~valid].any(), name
+    assert (np.asarray(traj.info["logits"])[valid, 0] != 0).all()  # the depot's logit
     logp = jnp.take_along_axis(
         jax.nn.log_softmax(traj.info["logits"]), traj.info["slot"][..., None], -1
     )[..., 0]

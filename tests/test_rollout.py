@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -75,6 +77,82 @@ def test_extra_steps_after_the_batch_ended_change_nothing(batch, nearest_rollout
     chex.assert_trees_all_equal(final_ts, nearest_rollout[1])
     assert not bool(traj.valid[:, CONFIG.max_steps :].any())
     assert float(jnp.abs(traj.reward[:, CONFIG.max_steps :]).sum()) == 0.0
+
+
+def random_or_depot(key, state, timestep, carry):
+    """`random_policy`, or the depot with probability `p_depot`; with `shuttle`, back to
+    the depot after every visit and from the depot a random observed customer (the
+    depot if none): long episodes. carry = (p_depot, shuttle), one per episode. Its info
+    per decision: a one, the node and the action mask."""
+    p_depot, shuttle = carry
+    k_depot, k_random = jax.random.split(key)
+    obs = timestep.observation
+    node, _, _ = random_policy(k_random, state, timestep)
+    node = jnp.where(jax.random.uniform(k_depot) < p_depot, 0, node)
+    no_customer = ~jnp.any(obs.customer_mask)
+    customers_only = obs.replace(action_mask=obs.action_mask.at[0].set(no_customer))
+    customer, _, _ = random_policy(k_random, state, timestep.replace(observation=customers_only))
+    at_depot = state.vehicle_node[state.vehicle] == 0
+    node = jnp.where(shuttle, jnp.where(at_depot, customer, 0), node)
+    info = {"one": jnp.ones(()), "node": node, "mask": obs.action_mask}
+    return node, info, carry
+
+
+@pytest.fixture(scope="module")
+def longer_random_rollouts(batch):
+    """{"static", "dynamic"}: (config, rollout) of `random_or_depot` (p_depot 0, 0.3, 0.7,
+    1, then 4 shuttles; k2 1..8) on the batch's instances under a scan 20 steps longer
+    than `max_steps`.
+    "static" has no reveals; in "dynamic" customer j is revealed at 10 j: N distinct
+    reveal times, the most the bound allows for (each a wait of every vehicle)."""
+    n = CONFIG.num_customers
+    instances = batch[0].instance
+    k1, k2 = jnp.full((8,), 2), jnp.arange(8) + 1
+    modes = (jnp.asarray([0.0, 0.3, 0.7, 1.0] * 2), jnp.arange(8) >= 4)  # (p_depot, shuttle)
+    out = {}
+    for name, ratio, reveal in [
+        ("static", 0.0, jnp.zeros(n)),
+        ("dynamic", CONFIG.dynamic_ratio, 10.0 * jnp.arange(1, n + 1)),
+    ]:
+        config = dataclasses.replace(CONFIG, dynamic_ratio=ratio)
+        env = VRPTW(config)
+
+        def run(key, reveal, env=env, steps=config.max_steps + 20):
+            insts = instances.replace(reveal=jnp.broadcast_to(reveal, instances.reveal.shape))
+            state, ts = jax.vmap(env.init)(insts, k1, k2)
+            return rollout(env, random_or_depot, key, state, ts, modes, num_steps=steps)
+
+        out[name] = config, jax.jit(run)(jax.random.key(12), reveal)
+    return out
+
+
+@pytest.mark.parametrize("name", ["static", "dynamic"])
+def test_random_episodes_end_within_max_steps_under_a_longer_scan(longer_random_rollouts, name):
+    config, (final, _, traj) = longer_random_rollouts[name]
+    assert traj.valid.shape[1] == config.max_steps + 20  # room to overrun the bound
+    assert bool(final.done.all())
+    lengths = np.asarray(traj.valid.sum(1))
+    assert (lengths <= config.max_steps).all(), (lengths, config.max_steps)
+    np.testing.assert_array_equal(lengths, final.step_count)
+    # Always the depot (episode 3): every vehicle waits at each of the R distinct reveal
+    # times, then finishes: M (R + 1) decisions, the bound's wait term reached.
+    reveals = config.num_customers if name == "dynamic" else 0
+    assert lengths[3] == config.num_vehicles * (reveals + 1)
+
+
+def test_info_and_action_are_zero_after_an_episode_ends_while_others_go_on(
+    longer_random_rollouts,
+):
+    _, (_, _, traj) = longer_random_rollouts["dynamic"]
+    valid = np.asarray(traj.valid)
+    batch_live = valid.any(axis=0)  # [T]: some episode still runs (live scan steps)
+    ended_early = ~valid & batch_live[None]
+    assert ended_early.sum() > 20  # the case under test: not the batch-level idle step
+    np.testing.assert_array_equal(traj.info["one"], valid.astype(np.float32))
+    assert not np.asarray(traj.info["node"])[~valid].any()
+    assert not np.asarray(traj.info["mask"])[~valid].any()
+    assert not np.asarray(traj.action)[~valid].any()
+    assert np.asarray(traj.info["mask"])[valid, 0].all()  # live decisions are recorded
 
 
 def test_full_observations_are_recorded_on_request(batch):

@@ -28,16 +28,23 @@ class Policy(Protocol):
 
 
 class Trajectory(NamedTuple):
-    """Per-decision record of a rollout, [T] (or [B, T] from `rollout`)."""
+    """Per-decision record of a rollout, [T] (or [B, T] from `rollout`).
 
-    action: jax.Array  # [T] int32: node the policy chose (before any invalid -> depot)
+    Steps after an episode's end (`valid` False) hold `action` 0, `reward` 0, `done`
+    True, `invalid_action` False and zeros in every `info` leaf, whether the rest of the
+    batch still runs or not; `vehicle`, `time` and the observations keep their last
+    values. Losses must select the live decisions with `valid` alone (a zero log-prob
+    or value is not a marker of the end).
+    """
+
+    action: jax.Array  # [T] int32: node the policy chose (before invalid -> depot); 0 after the end
     reward: jax.Array  # [T] float32: timestep reward (0 after the end)
     done: jax.Array  # [T] bool: the episode has ended after this step
     valid: jax.Array  # [T] bool: a live decision (the episode had not ended before it)
     vehicle: jax.Array  # [T] int32: the acting vehicle
     time: jax.Array  # [T] float32, minutes: the clock at the decision
     invalid_action: jax.Array  # [T] bool: the action was outside the mask
-    info: Any  # [T, ...] pytree returned by the policy
+    info: Any  # [T, ...] pytree returned by the policy; zeros after the end
     observation: Observation | None  # [T, ...] the acting vehicle's view, if recorded
     full_observation: Observation | None  # [T, ...] the FO view, if recorded
 
@@ -58,7 +65,8 @@ def rollout(
 
     `state`, `timestep` and `carry` carry a leading batch axis B; `policy` and
     `env.step` are single-instance functions, vmapped here. One fixed-length
-    `lax.scan`: steps after an episode's end are no-ops marked `valid = False`, and once
+    `lax.scan`: steps after an episode's end are no-ops marked `valid = False` that
+    record zeros (the policy's `info` and action included, see `Trajectory`), and once
     every episode of the batch has ended the remaining iterations skip the work (a
     batch-level `lax.cond`, so the result is the same, only cheaper). Consumes `key`.
     Returns the final state and timestep [B] and the trajectory [B, T]. Jit it at the
@@ -71,11 +79,17 @@ def rollout(
     def decide(key, state, timestep, carry):
         node, info, carry = policy(key, state, timestep, carry)
         next_state, next_timestep = env.step(state, node)
+        live = ~state.done
+        # After its end an episode records zeros, as in the batch-level idle step below:
+        # the policy's outputs there are for a state nobody acts in.
+        node, info = jax.tree.map(
+            lambda x: jnp.where(live, x, jnp.zeros_like(x)), (jnp.asarray(node, jnp.int32), info)
+        )
         record = Trajectory(
-            action=jnp.asarray(node, jnp.int32),
+            action=node,
             reward=next_timestep.reward,
             done=next_timestep.done,
-            valid=~state.done,
+            valid=live,
             vehicle=state.vehicle,
             time=state.time,
             invalid_action=next_timestep.extras["invalid_action"],

@@ -223,7 +223,8 @@ class FastTrunk(nn.Module):
         dh = d // h
         dyn = jnp.where(cust_mask[:, None, :], dyn_in, 0.0)  # [T, 7, C]; empty slots zeroed
         other = other_inputs(depot_in, veh_in, veh_mask)  # [T, 10, 1+K1]
-        other_mask = jnp.concatenate([jnp.ones_like(veh_mask[:, :1]), veh_mask], axis=1)
+        depot_mask = jnp.ones((veh_mask.shape[0], 1), bool)  # not veh_mask[:, :1]: K1 may be 0
+        other_mask = jnp.concatenate([depot_mask, veh_mask], axis=1)
         scale = 1 / math.sqrt(dh)
         ctx = self.context_embed(self_in)  # [T, D]
         for i in range(cfg.decoder_layers):
@@ -388,7 +389,9 @@ class PolicyNetwork(nn.Module):
         s = self.scales
         if self.config.variant == "transformer":
             return self._transformer(obs)
-        static = feats.static_from_observation(obs, s)
+        # Empty slots zeroed before any layer (the dynamic part is zeroed in `decode`):
+        # their table columns are weighed by an exact 0, and 0 * NaN would be NaN.
+        static = jnp.where(obs.customer_mask[:, None], feats.static_from_observation(obs, s), 0.0)
         dyn = feats.dynamic_from_observation(obs, s)
         tables = {
             "actor": self.actor.encode(static),
