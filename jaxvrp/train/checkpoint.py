@@ -33,6 +33,16 @@ CONFIG_FILE = "config.json"
 RUN_FILE = "run.json"
 METRICS_FILE = "metrics.jsonl"
 CHECKPOINTS = "checkpoints"
+# Policies that ship with the package: run directories (config.json + the final
+# checkpoint) under jaxvrp/policies/, loaded by name.
+SHIPPED = Path(__file__).resolve().parent.parent / "policies"
+
+
+def shipped_policies() -> list[str]:
+    """Names of the policies that ship with jaxvrp (`load_policy(name)`)."""
+    if not SHIPPED.is_dir():
+        return []
+    return sorted(p.name for p in SHIPPED.iterdir() if (p / CONFIG_FILE).is_file())
 
 
 def read_config(run_dir: str | os.PathLike) -> TrainConfig:
@@ -192,17 +202,21 @@ def abstract_state(config: TrainConfig):
 
 def load_policy(run_dir_or_name: str | os.PathLike):
     """(env_config, params, apply) of the latest complete checkpoint of a run directory
-    of any stage (SPEC section 7). `env_config` is the `EnvConfig` the policy was
+    of any stage, or of a policy that ships with jaxvrp by name (`shipped_policies()`;
+    SPEC section 7). `env_config` is the `EnvConfig` the policy was
     trained for (its buffers K1, K2 those of the trained k), `apply(params,
     observation) -> (logits [1+K2], value [])` the pure single-observation contract.
     Unpickles nothing; a missing, partial or incompatible directory raises
     `ValueError` naming what is wrong."""
     path = Path(run_dir_or_name)
     if not path.exists():
-        raise ValueError(
-            f"{run_dir_or_name!s}: no such run directory (and no policy of that name ships "
-            "with jaxvrp; shipped names: none yet)"
-        )
+        name = str(run_dir_or_name)
+        if name not in shipped_policies():
+            raise ValueError(
+                f"{name}: no such run directory, and no policy of that name ships with "
+                f"jaxvrp (shipped: {', '.join(shipped_policies()) or 'none'})"
+            )
+        path = SHIPPED / name
     config = read_config(path)
     state = restore_checkpoint(path, abstract_state(config))
     model = PolicyModel.create(config.model, config.stage_env)
