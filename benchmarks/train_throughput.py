@@ -197,7 +197,7 @@ def render(res: dict, anchor: dict | None) -> str:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--worker", help=argparse.SUPPRESS)  # the core setup (common.run_worker)
     p.add_argument("--batch", type=int, default=512)
     p.add_argument("--chunk", type=int, default=2, help="iterations per jitted chunk")
     p.add_argument("--repeats", type=int, default=2, help="timed chunk calls (best counts)")
