@@ -363,3 +363,18 @@ def test_stage2_batches_sample_k_per_instance_in_the_configured_ranges():
     assert policy1.ks == ((1, 9), (50, 50))
     assert TrainConfig.preset("paper", "macopo").ks == ((9, 9), (10, 50))  # policy 2
     assert TrainConfig.preset("paper", "expert").ks == ((9, 9), (50, 50))
+
+
+def test_shipped_policy_loads_by_name():
+    from jaxvrp.train.checkpoint import shipped_policies
+
+    assert "cpu-expert" in shipped_policies()
+    env_config, params, apply = load_policy("cpu-expert")
+    assert env_config.num_customers == 50 and env_config.K2 == 50
+    env = VRPTW(env_config)
+    _, ts = jax.jit(env.reset, static_argnums=(1, 2))(jax.random.key(0), 9, 50)
+    logits, value = jax.jit(apply)(params, ts.observation)
+    chex.assert_shape(logits, (51,))
+    chex.assert_tree_all_finite(value)
+    with pytest.raises(ValueError, match="shipped: cpu-expert"):
+        load_policy("no-such-policy")
