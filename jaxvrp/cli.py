@@ -63,8 +63,9 @@ def _parser_for(hint):
     return {"metavar": metavar}, scalar(base)
 
 
-def _add_fields(parser, cls, prefix: str, skip=()) -> dict[str, tuple[str, object]]:
-    """One option per dataclass field; returns {dest: (field name, converter)}."""
+def _add_fields(parser, cls, prefix: str, presets, skip=()) -> dict[str, tuple[str, object]]:
+    """One option per dataclass field, its help the value in each preset (`presets`:
+    {preset name: an instance of `cls`}); returns {dest: (field name, converter)}."""
     hints = typing.get_type_hints(cls)
     group = parser.add_argument_group(
         f"{cls.__name__} fields" + (f" ({prefix}*)" if prefix else "")
@@ -76,8 +77,12 @@ def _add_fields(parser, cls, prefix: str, skip=()) -> dict[str, tuple[str, objec
         kwargs, convert = _parser_for(hints[f.name])
         flag = "--" + prefix + f.name.replace("_", "-")
         dest = (prefix + f.name).replace(".", "__")
-        default = f.default if f.default is not dataclasses.MISSING else "(preset)"
-        group.add_argument(flag, dest=dest, default=None, help=f"default: {default}", **kwargs)
+        values = {name: getattr(obj, f.name) for name, obj in presets.items()}
+        if len(set(map(repr, values.values()))) == 1:
+            text = f"default: {next(iter(values.values()))}"
+        else:
+            text = "default: " + ", ".join(f"{v} ({name})" for name, v in values.items())
+        group.add_argument(flag, dest=dest, default=None, help=text, **kwargs)
         out[dest] = (f.name, convert)
     return out
 
@@ -97,16 +102,21 @@ def _train_parser(sub):
     p.add_argument("--preset", default="cpu", choices=PRESETS, help="default: cpu")
     p.add_argument("--out", required=True, type=Path, help="run directory")
     p.add_argument("--expert", type=Path, help="stage-1 run directory (macopo, init_from_expert)")
-    p.add_argument("--iterations", type=int, help="iterations of the stage")
+    p.add_argument(
+        "--iterations", type=int, help="iterations of the stage (cpu: 3000, paper: 250000)"
+    )
     p.add_argument("--k1-range", nargs=2, type=int, metavar=("LO", "HI"), help="k1 ~ U(LO, HI)")
     p.add_argument("--k2-range", nargs=2, type=int, metavar=("LO", "HI"), help="k2 ~ U(LO, HI)")
     p.add_argument("--seed", type=int)
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    presets = {name: TrainConfig.preset(name) for name in PRESETS}
     fields = {
-        "train": _add_fields(p, TrainConfig, "", skip=_SPECIAL),
-        "env": _add_fields(p, EnvConfig, "env.", skip=("max_k1", "max_k2")),
-        "model": _add_fields(p, ModelConfig, "model."),
+        "train": _add_fields(p, TrainConfig, "", presets, skip=_SPECIAL),
+        "env": _add_fields(
+            p, EnvConfig, "env.", {k: c.env for k, c in presets.items()}, ("max_k1", "max_k2")
+        ),
+        "model": _add_fields(p, ModelConfig, "model.", {k: c.model for k, c in presets.items()}),
     }
     p.set_defaults(handler=_train, fields=fields)
 

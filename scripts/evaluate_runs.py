@@ -46,7 +46,11 @@ def evaluate_runs(runs: list[tuple[str, Path]], num_instances: int, seed: int = 
     """Rows {policy, view, mean, ci95} for the named runs and the heuristics, on
     `num_instances` instances of the runs' generator drawn from `seed`."""
     configs = [read_config(d) for _, d in runs]
-    env_cfg = EnvConfig(**{**configs[0].env.__dict__, "max_k1": None, "max_k2": None})
+    distribution = lambda c: {**c.env.__dict__, "max_k1": None, "max_k2": None}  # noqa: E731
+    for (_, d), c in zip(runs, configs, strict=True):
+        if distribution(c) != distribution(configs[0]):
+            raise ValueError(f"{d} was trained on other instances than {runs[0][1]}")
+    env_cfg = EnvConfig(**distribution(configs[0]))
     n, m = env_cfg.num_customers, env_cfg.num_vehicles
     keys = jax.random.split(jax.random.key(seed), num_instances)
     instances = jax.jit(jax.vmap(VRPTW(env_cfg).generate))(keys)

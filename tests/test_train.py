@@ -147,10 +147,12 @@ def test_stage2_macopo_brings_the_policy_closer_to_the_expert(macopo_run):
     # k2 <= 4 of 10 customers: the expert often prefers a customer the PO view lacks.
     assert np.mean([r["expert_mass_outside"] for r in rows]) > 0.01
     beta = np.array([r["beta1"] for r in rows])
-    # beta1 moves against the divergence: up while KL is above the target, down below.
-    steps = np.sign(np.diff(beta))
-    above = kl[:-1] > config.target_divergence
-    assert np.all(steps[above] >= 0) and np.all(steps[~above] <= 0)
+    # beta1 rises while the divergence stays above its target (Adam's steps keep the
+    # sign of gradients that all agree); the falling side is pinned in test_losses.
+    above = np.flatnonzero(kl <= config.target_divergence)
+    run = len(kl) if above.size == 0 else int(above[0])
+    assert run >= 2, kl
+    assert np.all(np.diff(beta[: run + 1]) > 0), beta[: run + 1]
 
 
 def test_mapg_never_calls_the_expert_and_macopo_does(monkeypatch):
@@ -204,6 +206,9 @@ def test_a_run_killed_mid_run_resumes_to_bit_identical_parameters(expert_run, ca
     tmp.mkdir()
     (tmp / "junk").write_text("partial")
     assert ckpt.latest_iteration(out) == killed_at
+    # Metric rows past the checkpoint (and half a line) are dropped and recomputed.
+    with open(out / ckpt.METRICS_FILE, "a") as f:
+        f.write(json.dumps({"iteration": killed_at + 1, "reward": -99.0}) + '\n{"iterat')
     resumed = _cli([*args, "--resume"], cache_dir)
     log = resumed.communicate(timeout=240)[0].decode()
     assert resumed.returncode == 0, log
@@ -236,6 +241,12 @@ def test_bad_config_values_stop_with_the_field_named():
     ]:
         with pytest.raises(ValueError, match=rf"TrainConfig\.{field}"):
             TrainConfig(env=env, **kwargs)
+    with pytest.raises(ValueError, match=r"TrainConfig\.k2_range must be None for stage 'expert'"):
+        TrainConfig(env=env, stage="expert", k2_range=(3, 4))
+    with pytest.raises(ValueError, match=r"TrainConfig\.init_from_expert"):
+        TrainConfig(env=env, stage="expert", init_from_expert=True)
+    with pytest.raises(ValueError, match="missing (Env|Train)Config fields"):
+        TrainConfig.from_dict({"stage": "mapg"})
     with pytest.raises(ValueError, match="preset"):
         TrainConfig.preset("gpu")
 
@@ -298,6 +309,9 @@ def test_run_directory_of_another_run_and_corrupt_checkpoints_are_refused(expert
         make_train(config).run(expert_dir, progress=False)
     with pytest.raises(ValueError, match="learning_rate, seed"):
         make_train(other).run(expert_dir, resume=True, progress=False)
+    shorter = TrainConfig(**{**config.__dict__, "iterations": 20})
+    with pytest.raises(ValueError, match="past the 20 iterations"):
+        make_train(shorter).run(expert_dir, resume=True, progress=False)
     bad = tmp_path / "bad"
     shutil.copytree(expert_dir, bad)
     (bad / "config.json").write_text("{not json")
@@ -378,3 +392,18 @@ def test_shipped_policy_loads_by_name():
     chex.assert_tree_all_finite(value)
     with pytest.raises(ValueError, match="shipped: cpu-expert"):
         load_policy("no-such-policy")
+
+
+def test_resumed_stage2_must_see_the_same_expert_checkpoint(expert_run, macopo_run, tmp_path):
+    expert_dir = expert_run[0]
+    out, config = macopo_run
+    info = json.loads((out / "run.json").read_text())
+    assert info["expert_dir"] == str(expert_dir.resolve())
+    assert info["expert_iteration"] == expert_run[1].iterations
+    copy = tmp_path / "expert-copy"
+    shutil.copytree(expert_dir, copy)
+    with pytest.raises(ValueError, match="trained against expert"):
+        make_train(config, copy).run(out, resume=True, progress=False)
+    # the same expert: a finished run resumes to nothing left to do
+    state = make_train(config, expert_dir).run(out, resume=True, progress=False)
+    assert int(state.iteration) == config.iterations

@@ -2,8 +2,10 @@
 and `load_policy` (SPEC section 7).
 
 A run directory holds:
-- `config.json`: the `TrainConfig` (its model variant resolved), written once;
-- `run.json`: package versions, git revision, host, the expert's directory (stage 2);
+- `config.json`: the `TrainConfig` (its model variant resolved), written when the run
+  starts (and again only when a resume extends `iterations`);
+- `run.json`: package versions, git revision, host, the expert's directory and the
+  checkpoint of it that was loaded (stage 2; a resume must find the same);
 - `metrics.jsonl`: one JSON object per iteration;
 - `checkpoints/<iteration>/`: orbax checkpoints of the whole `TrainState` (parameters,
   optimiser states, log beta1, PRNG key, iteration), written atomically (orbax writes a
@@ -87,7 +89,7 @@ def config_differences(a: TrainConfig, b: TrainConfig, ignore=("iterations",)) -
     return out
 
 
-def run_info(expert_dir: str | None) -> dict[str, Any]:
+def run_info(expert_dir: str | None, expert_iteration: int | None = None) -> dict[str, Any]:
     """What is written beside a run: versions, git revision, host."""
     import flax
     import optax
@@ -133,6 +135,7 @@ def run_info(expert_dir: str | None) -> dict[str, Any]:
         "devices": [str(d) for d in jax.devices()],
         "host": platform.node(),
         "expert_dir": None if expert_dir is None else str(Path(expert_dir).resolve()),
+        "expert_iteration": expert_iteration,
     }
 
 

@@ -58,7 +58,7 @@ class TrainConfig:
         from lo..hi (stage 2; the expert always sees k1 = M-1, k2 = N). None = the
         paper's policy 2: k1 = M-1, k2 ~ U(min(10, N), N).
       init_from_expert: stage 2 starts from the expert's parameters instead of fresh
-        ones (the expert's model config is then used).
+        ones (stage 2's model config must equal the expert's in any case).
       seed: of the whole run (instances, k, actions, initial parameters).
     """
 
@@ -125,6 +125,10 @@ class TrainConfig:
                 and lo <= r[0] <= r[1] <= hi
             )
             _check(ok, name, f"None or (lo, hi) with {lo} <= lo <= hi <= {hi}", r)
+            if self.stage == "expert" and r is not None:
+                _check(False, name, "None for stage 'expert' (it sees k1 = M-1, k2 = N)", r)
+        if self.stage == "expert" and self.init_from_expert:
+            _check(False, "init_from_expert", "False for stage 'expert'", True)
 
     # ------------------------------------------------------------------ derived
 
@@ -143,14 +147,6 @@ class TrainConfig:
         """`env` with buffers sized by the largest k trained (K1 = k1 hi, K2 = k2 hi)."""
         (_, k1_hi), (_, k2_hi) = self.ks
         return dataclasses.replace(self.env, max_k1=k1_hi, max_k2=k2_hi)
-
-    @property
-    def uses_expert(self) -> bool:
-        return self.stage == "macopo" or (self.stage == "mapg" and self.init_from_expert)
-
-    @property
-    def epochs(self) -> float:
-        return self.iterations / self.iterations_per_epoch
 
     # ------------------------------------------------------------------ presets
 
@@ -190,7 +186,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         """The inverse of `to_dict` (lists back to tuples). Unknown or missing fields and
-        invalid values raise `ValueError`."""
+        invalid values raise `ValueError` (a stored config must name every field)."""
         if not isinstance(data, dict):
             raise ValueError(f"a TrainConfig must be a JSON object; got {type(data).__name__}")
         fields = dict(data)
@@ -205,9 +201,11 @@ def _dataclass_from(cls, data: dict[str, Any]):
     if not isinstance(data, dict):
         raise ValueError(f"{cls.__name__} must be a JSON object; got {data!r}")
     names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
+    unknown, missing = sorted(set(data) - names), sorted(names - set(data))
     if unknown:
         raise ValueError(f"unknown {cls.__name__} fields {unknown}")
+    if missing:
+        raise ValueError(f"missing {cls.__name__} fields {missing}")
     hints = typing.get_type_hints(cls)
     values = {}
     for name, value in data.items():

@@ -40,6 +40,7 @@ class Trainer:
     stage: Stage
     expert_params: Any = None  # the frozen expert (MACOPO) or the initial parameters
     expert_dir: Path | None = None
+    expert_iteration: int | None = None  # the expert checkpoint loaded
 
     def init_state(self) -> TrainState:
         """The state before iteration 0, from `config.seed`."""
@@ -124,9 +125,15 @@ class Trainer:
                 raise ValueError(
                     f"{out} holds another run's config: it differs in {', '.join(diff)}"
                 )
+            self._check_same_expert(out)
+            step = ckpt.latest_iteration(out)
+            if step is not None and step > self.config.iterations:
+                raise ValueError(
+                    f"{out} has a checkpoint at iteration {step}, past the "
+                    f"{self.config.iterations} iterations asked for: pass --iterations >= {step}"
+                )
             if stored.iterations != self.config.iterations:
                 ckpt.write_json_atomic(config_path, self.config.to_json())
-            step = ckpt.latest_iteration(out)
             if step is not None:
                 state = ckpt.restore_checkpoint(out, jax.eval_shape(self.init_state), step)
                 _truncate_metrics(out, step)
@@ -134,10 +141,25 @@ class Trainer:
         else:
             out.mkdir(parents=True, exist_ok=True)
             ckpt.write_json_atomic(config_path, self.config.to_json())
-            info = ckpt.run_info(None if self.expert_dir is None else str(self.expert_dir))
+            expert = None if self.expert_dir is None else str(self.expert_dir)
+            info = ckpt.run_info(expert, self.expert_iteration)
             ckpt.write_json_atomic(out / ckpt.RUN_FILE, json.dumps(info, indent=2))
         _truncate_metrics(out, 0)
         return self.init_state()
+
+    def _check_same_expert(self, out: Path) -> None:
+        """A resumed stage 2 must see the same expert checkpoint as before."""
+        try:
+            info = json.loads((out / ckpt.RUN_FILE).read_text())
+        except (OSError, json.JSONDecodeError):
+            info = {}
+        mine = None if self.expert_dir is None else str(self.expert_dir.resolve())
+        before = (info.get("expert_dir"), info.get("expert_iteration"))
+        if info and before != (mine, self.expert_iteration):
+            raise ValueError(
+                f"{out} was trained against expert {before[0]} (checkpoint {before[1]}); "
+                f"this run has {mine} (checkpoint {self.expert_iteration})"
+            )
 
     def _rows(self, metrics: dict, end: int, length: int, seconds: float) -> list[dict]:
         cfg = self.config
@@ -159,8 +181,6 @@ def make_train(config: TrainConfig, expert_dir: str | os.PathLike | None = None)
     model); `ValueError` names what is wrong."""
     config = dataclasses.replace(config, model=config.model.resolved())
     needs_expert = config.stage == "macopo" or config.init_from_expert
-    if config.stage == "expert" and config.init_from_expert:
-        raise ValueError("TrainConfig.init_from_expert is for stage 2 (macopo, mapg) only")
     if not needs_expert:
         if expert_dir is not None:
             raise ValueError(
@@ -203,9 +223,10 @@ def make_train(config: TrainConfig, expert_dir: str | os.PathLike | None = None)
             "expert's architecture"
         )
     expert_model = PolicyModel.create(expert_config.model, expert_config.stage_env)
-    expert_state = ckpt.restore_checkpoint(expert_dir, ckpt.abstract_state(expert_config))
+    step = ckpt.latest_iteration(expert_dir)
+    expert_state = ckpt.restore_checkpoint(expert_dir, ckpt.abstract_state(expert_config), step)
     stage = Stage.create(config, expert_model)
-    return Trainer(config, stage, expert_state.params, expert_dir)
+    return Trainer(config, stage, expert_state.params, expert_dir, step)
 
 
 # ---------------------------------------------------------------- files and progress
@@ -226,7 +247,8 @@ def _append_metrics(out: Path, rows: list[dict], writer) -> None:
 
 def _truncate_metrics(out: Path, iteration: int) -> None:
     """Keeps the metric rows up to `iteration` (those after the checkpoint a run resumes
-    from are recomputed), dropping a half-written last line."""
+    from are recomputed), dropping lines that do not parse (a half-written last line).
+    TensorBoard events are not rewritten: a resumed run logs those iterations again."""
     path = out / ckpt.METRICS_FILE
     if not path.exists():
         return

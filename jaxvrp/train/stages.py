@@ -173,17 +173,17 @@ class Stage:
             log_mu, outside = self.expert_log_probs(expert_params, instances, traj)
         beta1 = jnp.exp(state.log_beta1) if macopo else jnp.zeros((), jnp.float32)
         grads, metrics = jax.grad(self.loss, has_aux=True)(
-            state.params, instances, traj, log_mu, jax.lax.stop_gradient(beta1)
+            state.params, instances, traj, log_mu, beta1
         )
         updates, opt_state = self.optimizer().update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         log_beta1, beta1_opt_state = state.log_beta1, state.beta1_opt_state
         if macopo:
-            target = metrics["kl"] if cfg.divergence == "kl" else metrics["cross_entropy"]
+            divergence = metrics["kl"] if cfg.divergence == "kl" else metrics["cross_entropy"]
             beta_grad, m = jax.grad(losses.beta1_loss, has_aux=True)(
-                state.log_beta1, target, cfg.target_divergence
+                state.log_beta1, divergence, cfg.target_divergence
             )
-            metrics |= {"beta1_loss": m["beta1_loss"], "divergence": target}
+            metrics |= {"beta1_loss": m["beta1_loss"], "divergence": divergence}
             step, beta1_opt_state = self.beta1_optimizer().update(beta_grad, beta1_opt_state)
             log_beta1 = optax.apply_updates(log_beta1, step)
             metrics["expert_mass_outside"] = losses.masked_mean(outside, traj.valid)
