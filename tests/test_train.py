@@ -245,7 +245,7 @@ def test_bad_config_values_stop_with_the_field_named():
         TrainConfig(env=env, stage="expert", k2_range=(3, 4))
     with pytest.raises(ValueError, match=r"TrainConfig\.init_from_expert"):
         TrainConfig(env=env, stage="expert", init_from_expert=True)
-    with pytest.raises(ValueError, match="missing (Env|Train)Config fields"):
+    with pytest.raises(ValueError, match=r"missing (Env|Train)Config fields"):
         TrainConfig.from_dict({"stage": "mapg"})
     with pytest.raises(ValueError, match="preset"):
         TrainConfig.preset("gpu")
