@@ -252,19 +252,13 @@ def _truncate_metrics(out: Path, iteration: int) -> None:
     path = out / ckpt.METRICS_FILE
     if not path.exists():
         return
-    kept = []
-    for line in path.read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if row.get("iteration", 0) <= iteration:
-            kept.append(line)
-    ckpt.write_json_atomic(path, "".join(line + "\n" for line in kept))
+    kept = [row for row in read_metrics(out) if row.get("iteration", 0) <= iteration]
+    ckpt.write_json_atomic(path, "".join(json.dumps(row) + "\n" for row in kept))
 
 
 def read_metrics(run_dir: str | os.PathLike) -> list[dict]:
-    """The metric rows of a run directory, in order."""
+    """The metric rows of a run directory, in order; lines that do not parse (a
+    half-written last line) are skipped."""
     path = Path(run_dir) / ckpt.METRICS_FILE
     if not path.exists():
         return []
