@@ -63,6 +63,18 @@ def _parser_for(hint):
     return {"metavar": metavar}, scalar(base)
 
 
+def _choices() -> dict[tuple[str, str], tuple[str, ...]]:
+    """The allowed values of the string fields that have a fixed set of them."""
+    from jaxvrp.policy.config import VARIANTS
+    from jaxvrp.train.config import DIVERGENCES, LR_SCHEDULES
+
+    return {
+        ("TrainConfig", "divergence"): DIVERGENCES,
+        ("TrainConfig", "lr_schedule"): LR_SCHEDULES,
+        ("ModelConfig", "variant"): (*VARIANTS, "auto"),
+    }
+
+
 def _add_fields(parser, cls, prefix: str, presets, skip=()) -> dict[str, tuple[str, object]]:
     """One option per dataclass field, its help the value in each preset (`presets`:
     {preset name: an instance of `cls`}); returns {dest: (field name, converter)}."""
@@ -75,6 +87,9 @@ def _add_fields(parser, cls, prefix: str, presets, skip=()) -> dict[str, tuple[s
         if f.name in skip:
             continue
         kwargs, convert = _parser_for(hints[f.name])
+        choices = _choices().get((cls.__name__, f.name))
+        if choices is not None:  # argparse names the allowed values on a bad one
+            kwargs = {"choices": choices, "metavar": "{" + ",".join(choices) + "}"}
         flag = "--" + prefix + f.name.replace("_", "-")
         dest = (prefix + f.name).replace(".", "__")
         values = {name: getattr(obj, f.name) for name, obj in presets.items()}

@@ -19,6 +19,7 @@ import time
 
 import chex
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -238,6 +239,7 @@ def test_bad_config_values_stop_with_the_field_named():
         ({"beta1_init": 0.0}, "beta1_init"),
         ({"divergence": "tv"}, "divergence"),
         ({"max_grad_norm": -1.0}, "max_grad_norm"),
+        ({"lr_schedule": "step"}, "lr_schedule"),
     ]:
         with pytest.raises(ValueError, match=rf"TrainConfig\.{field}"):
             TrainConfig(env=env, **kwargs)
@@ -249,6 +251,25 @@ def test_bad_config_values_stop_with_the_field_named():
         TrainConfig.from_dict({"stage": "mapg"})
     with pytest.raises(ValueError, match="preset"):
         TrainConfig.preset("gpu")
+
+
+@pytest.mark.parametrize("schedule", ["constant", "linear", "cosine"])
+def test_learning_rate_schedules_start_at_the_rate_and_decay_to_zero(schedule):
+    config = TrainConfig(learning_rate=1e-2, iterations=10, lr_schedule=schedule)
+    opt = Stage.create(config).optimizer()
+    params = {"w": jnp.zeros(())}
+    state = opt.init(params)
+    steps = []
+    for _ in range(config.iterations + 1):  # Adam's first step is -lr * sign(g)
+        update, state = opt.update({"w": jnp.ones(())}, state, params)
+        steps.append(-float(update["w"]))
+    assert steps[0] == pytest.approx(1e-2, rel=1e-3)
+    if schedule == "constant":
+        assert steps[-1] == pytest.approx(1e-2, rel=1e-3)
+    else:  # falls monotonically to exactly 0 at `iterations`
+        assert np.all(np.diff(steps) < 0)
+        assert steps[-1] == 0.0
+        assert steps[5] < (0.6e-2 if schedule == "linear" else 0.55e-2)
 
 
 def test_cli_reports_bad_values_before_any_compute(tmp_path, capsys):
@@ -263,6 +284,10 @@ def test_cli_reports_bad_values_before_any_compute(tmp_path, capsys):
         code = main(["train", "--stage", "mapg", "--out", str(out), *extra])
         assert code == 2
         assert message in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:  # argparse's own check of the choices
+        main(["train", "--stage", "mapg", "--out", str(out), "--lr-schedule", "step"])
+    assert exit_info.value.code == 2
+    assert "--lr-schedule: invalid choice: 'step'" in capsys.readouterr().err
     assert not out.exists()
 
 

@@ -146,8 +146,6 @@ class PolicyModel:
             return net.apply(variables, cache, obs, critic_obs, method=PolicyNetwork.decode_pair)
 
         batched = jax.vmap(decode)  # [G] caches, [G, chunk] observations
-        if remat:
-            batched = jax.checkpoint(batched)
 
         def run_group(args):
             insts, views, longest = args  # [G], [nC, G, chunk, ...], []
@@ -157,11 +155,15 @@ class PolicyModel:
             def skip(caches, part):
                 return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
-            def run(args):
-                i, part = args
+            def run(i, part):
                 return jax.lax.cond(i * chunk < longest, batched, skip, caches, part)
 
-            return jax.lax.map(run, (jnp.arange(num_chunks), views))  # [nC, G, chunk, ...]
+            # Rematerialise the whole chunk, `cond` included, with the group's caches
+            # closed over: they stay loop-invariant residuals of the map (a checkpoint
+            # inside the `cond` made them residuals of every chunk, copied per chunk).
+            if remat:
+                run = jax.checkpoint(run)
+            return jax.lax.map(lambda a: run(*a), (jnp.arange(num_chunks), views))
 
         def by_group(x):  # [B, ...] -> sorted [B / G, G, ...]
             return x[order].reshape(b // group, group, *x.shape[1:])

@@ -13,6 +13,7 @@ from jaxvrp.policy.config import ModelConfig
 
 STAGES = ("expert", "macopo", "mapg")
 DIVERGENCES = ("kl", "cross_entropy")
+LR_SCHEDULES = ("constant", "linear", "cosine")
 PRESETS = ("cpu", "paper")
 
 
@@ -39,7 +40,10 @@ class TrainConfig:
       chunk_iterations: iterations jitted together as one `lax.scan`; metrics are
         written and checkpoints saved at chunk boundaries.
       checkpoint_every: save a checkpoint every this many chunks (and at the end).
-      learning_rate: Adam step size of the policy / critic parameters.
+      learning_rate: Adam step size of the policy / critic parameters (at the start).
+      lr_schedule: "constant" (the paper), or "linear" / "cosine": the step size decays
+        from `learning_rate` to 0 over `iterations` (a longer or shorter run keeps its
+        own schedule: `iterations` is part of the run's config).
       max_grad_norm: clip the global gradient norm to this; None = no clipping.
       beta2: weight of the value error (R - V)^2.
       discount: of the reward-to-go (1 = undiscounted, the default).
@@ -71,6 +75,7 @@ class TrainConfig:
     chunk_iterations: int = 25
     checkpoint_every: int = 4
     learning_rate: float = 1e-4
+    lr_schedule: str = "constant"
     max_grad_norm: float | None = None
     beta2: float = 1.0
     discount: float = 1.0
@@ -111,6 +116,8 @@ class TrainConfig:
         for name in ("normalize_advantages", "init_from_expert"):
             v = getattr(self, name)
             _check(isinstance(v, bool), name, "a bool", v)
+        v = self.lr_schedule
+        _check(v in LR_SCHEDULES, "lr_schedule", f"one of {LR_SCHEDULES}", v)
         _check(
             self.divergence in DIVERGENCES, "divergence", f"one of {DIVERGENCES}", self.divergence
         )

@@ -63,7 +63,12 @@ class Stage:
 
     def optimizer(self) -> optax.GradientTransformation:
         cfg = self.config
-        adam = optax.adam(cfg.learning_rate)
+        lr, n = cfg.learning_rate, cfg.iterations
+        if cfg.lr_schedule == "linear":
+            lr = optax.linear_schedule(lr, 0.0, n)
+        elif cfg.lr_schedule == "cosine":
+            lr = optax.cosine_decay_schedule(lr, n)
+        adam = optax.adam(lr)
         if cfg.max_grad_norm is None:
             return adam
         return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), adam)
