@@ -253,6 +253,15 @@ def test_bad_config_values_stop_with_the_field_named():
         TrainConfig.preset("gpu")
 
 
+def test_a_stored_config_from_before_a_field_was_added_loads_as_it_ran():
+    stored = TrainConfig(lr_schedule="constant").to_dict()
+    del stored["lr_schedule"]  # written before the field existed
+    assert TrainConfig.from_dict(stored) == TrainConfig(lr_schedule="constant")
+    stored["lr_shedule"] = "cosine"  # a misspelt field is still refused
+    with pytest.raises(ValueError, match=r"unknown TrainConfig fields \['lr_shedule'\]"):
+        TrainConfig.from_dict(stored)
+
+
 @pytest.mark.parametrize("schedule", ["constant", "linear", "cosine"])
 def test_learning_rate_schedules_start_at_the_rate_and_decay_to_zero(schedule):
     config = TrainConfig(learning_rate=1e-2, iterations=10, lr_schedule=schedule)

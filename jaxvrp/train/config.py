@@ -15,6 +15,9 @@ STAGES = ("expert", "macopo", "mapg")
 DIVERGENCES = ("kl", "cross_entropy")
 LR_SCHEDULES = ("constant", "linear", "cosine")
 PRESETS = ("cpu", "paper")
+# Fields added after run directories were first written, with the value that older runs
+# used without naming it: a stored config that lacks one of them still loads, as it ran.
+ADDED_FIELDS: dict[str, Any] = {"lr_schedule": "constant"}
 
 
 def _check(ok: bool, field: str, allowed: str, value: object) -> None:
@@ -193,10 +196,11 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         """The inverse of `to_dict` (lists back to tuples). Unknown or missing fields and
-        invalid values raise `ValueError` (a stored config must name every field)."""
+        invalid values raise `ValueError` (a stored config must name every field, except
+        those of `ADDED_FIELDS`, which take the value older runs used)."""
         if not isinstance(data, dict):
             raise ValueError(f"a TrainConfig must be a JSON object; got {type(data).__name__}")
-        fields = dict(data)
+        fields = {**ADDED_FIELDS, **data}
         fields["env"] = _dataclass_from(EnvConfig, fields.get("env", {}))
         fields["model"] = _dataclass_from(ModelConfig, fields.get("model", {}))
         return _dataclass_from(cls, fields)
