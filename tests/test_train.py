@@ -51,7 +51,8 @@ EXPERT_ARGS = [
     "--batch-size", "64", "--iterations", "40", "--chunk-iterations", "10",
     "--checkpoint-every", "1", "--seed", "0",
 ]  # fmt: skip
-MACOPO_OVERRIDES = {"k2_range": (3, 4), "iterations": 30, "seed": 4}
+# A target below the divergence of the first iterations, so that beta1 rises first.
+MACOPO_OVERRIDES = {"k2_range": (3, 4), "iterations": 30, "seed": 4, "target_divergence": 0.1}
 
 
 def _config(args, out):

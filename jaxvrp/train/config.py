@@ -179,7 +179,6 @@ class TrainConfig:
                 "normalize_advantages": True,
                 "return_scale": 10.0,
                 "beta1_learning_rate": 1e-2,
-                "target_divergence": 0.1,
             }
         else:
             raise ValueError(f"preset must be one of {PRESETS}; got {name!r}")
