@@ -2,7 +2,9 @@
 (95% confidence intervals): the learning result of a training run.
 
 Each run is evaluated with the view it was trained for (its largest k); the heuristics
-with the full view and with every k2 of the runs.
+with the full view and with every k2 of the runs. Two runs evaluated with the same view
+are also compared per instance (paired): the mean of their difference with its 95%
+confidence interval.
 
     python scripts/evaluate_runs.py RUN_DIR [RUN_DIR ...] [--instances 1000] [--out FILE]
 """
@@ -67,10 +69,22 @@ def evaluate_runs(runs: list[tuple[str, Path]], num_instances: int, seed: int = 
         jobs += [
             (name, env, p, m - 1, k2, None) for name, p in heuristic_policies(env.config).items()
         ]
-    rows = []
-    for label, env, policy, k1, k2, carry_fn in tqdm(jobs, desc="evaluate", unit="policy"):
-        mean, half = mean_ci(evaluate(env, policy, instances, k1, k2, carry_fn))
-        rows.append({"policy": label, "view": f"k=({k1}, {k2})", "mean": mean, "ci95": half})
+    rows, runs_by_view = [], {}
+    for i, (label, env, policy, k1, k2, carry_fn) in enumerate(
+        tqdm(jobs, desc="evaluate", unit="policy")
+    ):
+        rewards = evaluate(env, policy, instances, k1, k2, carry_fn)
+        mean, half = mean_ci(rewards)
+        view = f"k=({k1}, {k2})"
+        rows.append({"policy": label, "view": view, "mean": mean, "ci95": half})
+        if i < len(runs):
+            runs_by_view.setdefault(view, []).append((label, rewards))
+    for view, evaluated in runs_by_view.items():
+        for j, (a, ra) in enumerate(evaluated):
+            for b, rb in evaluated[j + 1 :]:
+                mean, half = mean_ci(ra - rb)
+                label = f"{a} - {b} (paired)"
+                rows.append({"policy": label, "view": view, "mean": mean, "ci95": half})
     return rows
 
 
