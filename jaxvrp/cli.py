@@ -82,12 +82,12 @@ def _add_fields(parser, cls, prefix: str, presets, skip=()) -> dict[str, tuple[s
     group = parser.add_argument_group(
         f"{cls.__name__} fields" + (f" ({prefix}*)" if prefix else "")
     )
-    out = {}
+    out, allowed = {}, _choices()
     for f in dataclasses.fields(cls):
         if f.name in skip:
             continue
         kwargs, convert = _parser_for(hints[f.name])
-        choices = _choices().get((cls.__name__, f.name))
+        choices = allowed.get((cls.__name__, f.name))
         if choices is not None:  # argparse names the allowed values on a bad one
             kwargs = {"choices": choices, "metavar": "{" + ",".join(choices) + "}"}
         flag = "--" + prefix + f.name.replace("_", "-")
