@@ -57,14 +57,15 @@ def matmul_peak(n: int = 2048, repeats: int = 5) -> float:
     return 2 * n**3 / best / 1e9
 
 
-def stage_config(model_name: str, stage: str, batch: int):
+def stage_config(model_name: str, stage: str, batch: int, num_devices: int = 1):
     from jaxvrp import ModelConfig
     from jaxvrp.train import TrainConfig
 
     base = TrainConfig.preset("cpu" if model_name == "cpu" else "paper", stage)
     model = base.model if model_name == "cpu" else ModelConfig()
     k2 = None if stage == "expert" else (PO_K2, PO_K2)
-    return TrainConfig(**{**base.__dict__, "model": model, "batch_size": batch, "k2_range": k2})
+    fields = {"model": model, "batch_size": batch, "k2_range": k2, "num_devices": num_devices}
+    return TrainConfig(**{**base.__dict__, **fields})
 
 
 def useful_flops(model, params, stage: str, live: float, batch: int) -> float:
@@ -86,7 +87,9 @@ def measure(model_name: str, stage: str, args, trained) -> dict:
 
     from jaxvrp.train.stages import Stage
 
-    config = stage_config(model_name, stage, args.batch)
+    # "2-devices": the batch split over the host's devices (TrainConfig.num_devices).
+    devices = jax.device_count() if args.worker == "2-devices" else 1
+    config = stage_config(model_name, stage, args.batch, devices)
     expert_stage = Stage.create(stage_config(model_name, "expert", args.batch))
     stage_obj = Stage.create(config, expert_stage.model)
     init_params = trained if (trained is not None and model_name == "cpu") else None
@@ -96,6 +99,7 @@ def measure(model_name: str, stage: str, args, trained) -> dict:
         expert_params = (
             init_params if init_params is not None else expert_stage.init(jax.random.key(1)).params
         )
+    state, expert_params = stage_obj.replicate((state, expert_params))
     chunk = jax.jit(stage_obj.run_chunk, static_argnums=2)
     t0 = time.perf_counter()
     compiled = chunk.lower(state, expert_params, args.chunk).compile()
@@ -106,6 +110,8 @@ def measure(model_name: str, stage: str, args, trained) -> dict:
     per_iter = best / args.chunk
     flops = useful_flops(stage_obj.model, state.params, stage, live, args.batch)
     row = {
+        "setup": args.worker,
+        "num_devices": devices,
         "model": model_name,
         "variant": stage_obj.model.model_config.variant,
         "embed_dim": stage_obj.model.model_config.embed_dim,
@@ -158,11 +164,12 @@ def render(res: dict, anchor: dict | None) -> str:
     m = res["machine"]
     rate = anchor["instances_per_s"] if anchor else None
     headers = [
-        "model", "stage", "k", "params", "live decisions / scanned steps", "inst/s",
+        "setup", "model", "stage", "k", "params", "live decisions / scanned steps", "inst/s",
         "s/iteration", "x RL4CO", "compile s", "GFLOP/s (est.)", "% of peak",
     ]  # fmt: skip
     rows = [
         [
+            r.get("setup", "2-threads"),
             f"{r['model']} ({r['variant']}, D={r['embed_dim']})",
             r["stage"],
             r["k"],
@@ -178,11 +185,15 @@ def render(res: dict, anchor: dict | None) -> str:
         ]
         for r in res["rows"]
     ]
+    peaks = ", ".join(f"{k} {v:.1f}" for k, v in res["peak_gflops_by_setup"].items())
     text = (
-        f"CPU: {m['cpu']} ({m['cpu_count']} cores), jax {m['jax']} on {m['backend']}, "
-        f"{res['devices']} device(s), XLA's default threads (2). N={N}, M={M}, batch "
-        f"{res['rows'][0]['batch'] if res['rows'] else '-'}. Matmul peak in this run: "
-        f"{res['peak_gflops']:.1f} GFLOP/s.\n\n" + markdown_table(headers, rows)
+        f"CPU: {m['cpu']} ({m['cpu_count']} cores), jax {m['jax']} on {m['backend']}. "
+        f"N={N}, M={M}, batch {res['rows'][0]['batch'] if res['rows'] else '-'}. Setups, "
+        "each its own process: `2-threads` = one XLA device using both cores (XLA's "
+        "default threads); `2-devices` = XLA_FLAGS=--xla_force_host_platform_device_count=2"
+        " and the batch split over both devices (`TrainConfig.num_devices = 2`, data "
+        f"parallel under shard_map). Matmul peak (GFLOP/s, one device) in this run: {peaks}."
+        "\n\n" + markdown_table(headers, rows)
     )
     if anchor:
         text += (
@@ -203,6 +214,13 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=2, help="timed chunk calls (best counts)")
     p.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS)
     p.add_argument("--stages", nargs="+", default=list(STAGES), choices=STAGES)
+    p.add_argument(
+        "--setups",
+        nargs="+",
+        default=["2-threads", "2-devices"],
+        choices=["2-threads", "2-devices"],
+        help="core setups, each in its own process (see the table's header)",
+    )
     p.add_argument("--trained", type=Path, help="cpu-preset expert run directory")
     p.add_argument("--no-anchor", action="store_true", help="skip the RL4CO anchor")
     p.add_argument("--anchor-steps", type=int, default=5)
@@ -218,7 +236,14 @@ def main() -> None:
     ]  # fmt: skip
     if args.trained:
         extra += ["--trained", str(args.trained)]
-    res = run_worker(__file__, "2-threads", extra)
+    res: dict = {"rows": [], "peak_gflops_by_setup": {}, "by_setup": {}}
+    for setup in args.setups:
+        _log(f"setup {setup} ...")
+        part = run_worker(__file__, setup, extra)
+        res["machine"] = part["machine"]
+        res["rows"] += part["rows"]
+        res["peak_gflops_by_setup"][setup] = part["peak_gflops"]
+        res["by_setup"][setup] = {k: part[k] for k in ("machine", "devices", "peak_gflops")}
     anchor = None
     if not args.no_anchor:
         _log("RL4CO anchor ...")

@@ -222,6 +222,35 @@ def test_a_run_killed_mid_run_resumes_to_bit_identical_parameters(expert_run, ca
     assert [r["reward"] for r in rows] == [r["reward"] for r in ref]
 
 
+def test_data_parallel_averages_the_devices_gradients_once_and_resumes_exactly(cache_dir):
+    """Two host devices (a subprocess: the device count is fixed when jax starts): a
+    MACOPO iteration equals the one assembled by hand from each device's own gradient,
+    averaged (a sum, or a second mean, would scale the gradient norm by 2 or 1/2), the
+    two devices play different episodes, and a two-device run resumed after its first
+    iteration ends bit-identical to an uninterrupted one."""
+    env = {
+        **os.environ,
+        "JAX_COMPILATION_CACHE_DIR": str(cache_dir),
+        "JAX_PLATFORMS": "cpu",
+        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+    }
+    script = os.path.join(os.path.dirname(__file__), "data_parallel_check.py")
+    proc = subprocess.run(
+        [sys.executable, script], env=env, capture_output=True, text=True, timeout=400
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout)
+    for name in ("grad_norm", "reward", "kl", "log_beta1"):
+        sharded, by_hand = out[name]
+        assert sharded == pytest.approx(by_hand, rel=1e-5, abs=1e-6), name
+    # Adam's first step is about lr * sign(g): gradients that differ in the last bits
+    # (another compiled program) move the near-zero entries a little, never by a step.
+    assert out["params_diff"] < 0.05 * out["update_size"]
+    assert out["devices_differ"] > 0  # each device its own episodes
+    assert out["local_batch"] == 4
+    assert out["resume_equal"] and out["restored_equal"]
+
+
 # ---------------------------------------------------------------- errors
 
 
@@ -241,6 +270,8 @@ def test_bad_config_values_stop_with_the_field_named():
         ({"divergence": "tv"}, "divergence"),
         ({"max_grad_norm": -1.0}, "max_grad_norm"),
         ({"lr_schedule": "step"}, "lr_schedule"),
+        ({"num_devices": 0}, "num_devices"),
+        ({"batch_size": 6, "num_devices": 4}, "num_devices"),
     ]:
         with pytest.raises(ValueError, match=rf"TrainConfig\.{field}"):
             TrainConfig(env=env, **kwargs)
@@ -252,6 +283,9 @@ def test_bad_config_values_stop_with_the_field_named():
         TrainConfig.from_dict({"stage": "mapg"})
     with pytest.raises(ValueError, match="preset"):
         TrainConfig.preset("gpu")
+    too_many = jax.local_device_count() + 1
+    with pytest.raises(ValueError, match=r"num_devices must be <= the .*xla_force_host_platform"):
+        make_train(TrainConfig(env=env, batch_size=too_many, num_devices=too_many))
 
 
 def test_a_stored_config_from_before_a_field_was_added_loads_as_it_ran():

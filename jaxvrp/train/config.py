@@ -17,7 +17,7 @@ LR_SCHEDULES = ("constant", "linear", "cosine")
 PRESETS = ("cpu", "paper")
 # Fields added after run directories were first written, with the value that older runs
 # used without naming it: a stored config that lacks one of them still loads, as it ran.
-ADDED_FIELDS: dict[str, Any] = {"lr_schedule": "constant"}
+ADDED_FIELDS: dict[str, Any] = {"lr_schedule": "constant", "num_devices": 1}
 
 
 def _check(ok: bool, field: str, allowed: str, value: object) -> None:
@@ -36,7 +36,12 @@ class TrainConfig:
       env: the instance distribution (N, M, ...). Its neighbour buffers are set by the
         stage (`stage_env`), so `max_k1` / `max_k2` here are ignored.
       model: the policy / critic network (its variant resolved when the run starts).
-      batch_size: episodes per iteration.
+      batch_size: episodes per iteration, over all devices.
+      num_devices: local devices the batch is split over (data parallelism, each
+        device `batch_size / num_devices` episodes; 1 = one device, the exact
+        single-device program). Part of the run: a different split draws other
+        episodes. On CPU, more than one needs XLA_FLAGS=
+        --xla_force_host_platform_device_count=N set before jax starts.
       iterations: iterations of the whole stage (`epochs * iterations_per_epoch` in the
         paper's terms).
       iterations_per_epoch: for reporting only (the paper's epoch is 2,500 iterations).
@@ -73,6 +78,7 @@ class TrainConfig:
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
     batch_size: int = 512
+    num_devices: int = 1
     iterations: int = 250_000
     iterations_per_epoch: int = 2_500
     chunk_iterations: int = 25
@@ -102,6 +108,13 @@ class TrainConfig:
             _check(is_int(v) and v >= 1, name, "an int >= 1", v)
         v = self.checkpoint_every
         _check(is_int(v) and v >= 1, "checkpoint_every", "an int >= 1", v)
+        v = self.num_devices
+        _check(
+            is_int(v) and v >= 1 and self.batch_size % v == 0,
+            "num_devices",
+            f"an int >= 1 that divides batch_size = {self.batch_size}",
+            v,
+        )
         for name in ("learning_rate", "return_scale"):
             v = getattr(self, name)
             _check(is_finite(v) and v > 0, name, "a finite number > 0", v)

@@ -26,7 +26,7 @@ import numpy as np
 from jaxvrp.policy.model import PolicyModel
 from jaxvrp.train import checkpoint as ckpt
 from jaxvrp.train.config import TrainConfig
-from jaxvrp.train.stages import Stage, TrainState
+from jaxvrp.train.stages import Stage, TrainState, device_count_message
 
 # Shown on the progress bar, in this order, when the stage reports them.
 PROGRESS_FIELDS = ("reward", "loss", "kl", "beta1")
@@ -68,8 +68,9 @@ class Trainer:
         """Trains into `out_dir` (created), or continues the run there with `resume`.
         Returns the final state."""
         out = Path(out_dir)
-        state = self._prepare(out, resume)
+        state = self.stage.replicate(self._prepare(out, resume))
         expert = self.expert_params if self.config.stage == "macopo" else None
+        expert = self.stage.replicate(expert)
         lengths = self.schedule(int(state.iteration))
         bar = _progress(self.config, int(state.iteration), progress)
         writer = _tensorboard(out)
@@ -180,6 +181,8 @@ def make_train(config: TrainConfig, expert_dir: str | os.PathLike | None = None)
     checkpoint) and checks it matches (N, M, the rest of the instance distribution, the
     model); `ValueError` names what is wrong."""
     config = dataclasses.replace(config, model=config.model.resolved())
+    if config.num_devices > jax.local_device_count():
+        raise ValueError(device_count_message(config.num_devices, jax.local_device_count()))
     needs_expert = config.stage == "macopo" or config.init_from_expert
     if not needs_expert:
         if expert_dir is not None:

@@ -19,8 +19,11 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from jaxvrp.env.constants import EXPIRED, LATE, SERVED
 from jaxvrp.env.dynamics import VRPTW
@@ -30,6 +33,7 @@ from jaxvrp.train import losses
 from jaxvrp.train.config import TrainConfig
 
 Params = Any
+AXIS = "data"  # the mesh axis the batch is split over (num_devices > 1)
 
 
 @struct.dataclass
@@ -96,7 +100,7 @@ class Stage:
     def sample_ks(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Per-instance k1, k2 [B], each uniform on its range. Consumes `key`."""
         (k1_lo, k1_hi), (k2_lo, k2_hi) = self.config.ks
-        b = self.config.batch_size
+        b = self.local_batch
         a, c = jax.random.split(key)
         k1 = jax.random.randint(a, (b,), k1_lo, k1_hi + 1, jnp.int32)
         k2 = jax.random.randint(c, (b,), k2_lo, k2_hi + 1, jnp.int32)
@@ -108,7 +112,7 @@ class Stage:
         env, stage2 = self.env, self.config.stage != "expert"
         k_reset, k_ks, k_roll = jax.random.split(key, 3)
         k1, k2 = self.sample_ks(k_ks)
-        keys = jax.random.split(k_reset, self.config.batch_size)
+        keys = jax.random.split(k_reset, self.local_batch)
         states, timesteps = jax.vmap(env.reset)(keys, k1, k2)
         policy = ModelPolicy(self.model, params, view="po", record_logits=False)
         final, _, traj = rollout(
@@ -165,25 +169,48 @@ class Stage:
         metrics["loss"] = loss
         return loss, metrics
 
-    def update(self, state: TrainState, expert_params: Params | None = None):
-        """One training iteration: (new state, metrics of the batch)."""
-        cfg = self.config
-        key = jax.random.wrap_key_data(state.key)
-        key, k_collect = jax.random.split(key)
-        states, final, traj = self.collect(state.params, k_collect)
+    def gradients(self, params, log_beta1, expert_params, key):
+        """The loss's gradient on one fresh batch of this device's `local_batch`
+        episodes: (grads, metrics). Consumes `key`."""
+        states, final, traj = self.collect(params, key)
         instances = states.instance
-        macopo = cfg.stage == "macopo"
+        macopo = self.config.stage == "macopo"
         log_mu, outside = (None, None)
         if macopo:
             log_mu, outside = self.expert_log_probs(expert_params, instances, traj)
-        beta1 = jnp.exp(state.log_beta1) if macopo else jnp.zeros((), jnp.float32)
-        grads, metrics = jax.grad(self.loss, has_aux=True)(
-            state.params, instances, traj, log_mu, beta1
-        )
+        beta1 = jnp.exp(log_beta1) if macopo else jnp.zeros((), jnp.float32)
+        grads, metrics = jax.grad(self.loss, has_aux=True)(params, instances, traj, log_mu, beta1)
+        if macopo:
+            metrics["expert_mass_outside"] = losses.masked_mean(outside, traj.valid)
+        metrics |= episode_metrics(final, traj)
+        metrics["beta1"] = beta1
+        return grads, metrics
+
+    def update(self, state: TrainState, expert_params: Params | None = None):
+        """One training iteration: (new state, metrics of the batch). With
+        `num_devices` > 1 this runs on every device of `mesh()` (inside `run_chunk`'s
+        `shard_map`): each device plays its own `local_batch` episodes (its key folded
+        with its index) and the gradients and metrics are averaged over the devices once
+        (`reduce`), so every device applies the same update to the same parameters."""
+        cfg = self.config
+        key = jax.random.wrap_key_data(state.key)
+        key, k_collect = jax.random.split(key)
+        if cfg.num_devices > 1:
+            k_collect = jax.random.fold_in(k_collect, jax.lax.axis_index(AXIS))
+        grads, metrics = self.gradients(state.params, state.log_beta1, expert_params, k_collect)
+        if cfg.num_devices > 1:
+            grads, metrics = reduce_over_devices(grads, metrics)
+        return self.apply_gradients(state, grads, metrics, key)
+
+    def apply_gradients(self, state: TrainState, grads, metrics, key):
+        """The optimiser steps of the parameters and of log beta1 (MACOPO; its
+        divergence from `metrics`): (new state with `key`, metrics)."""
+        cfg = self.config
         updates, opt_state = self.optimizer().update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         log_beta1, beta1_opt_state = state.log_beta1, state.beta1_opt_state
-        if macopo:
+        metrics = dict(metrics)
+        if cfg.stage == "macopo":
             divergence = metrics["kl"] if cfg.divergence == "kl" else metrics["cross_entropy"]
             beta_grad, m = jax.grad(losses.beta1_loss, has_aux=True)(
                 state.log_beta1, divergence, cfg.target_divergence
@@ -191,9 +218,6 @@ class Stage:
             metrics |= {"beta1_loss": m["beta1_loss"], "divergence": divergence}
             step, beta1_opt_state = self.beta1_optimizer().update(beta_grad, beta1_opt_state)
             log_beta1 = optax.apply_updates(log_beta1, step)
-            metrics["expert_mass_outside"] = losses.masked_mean(outside, traj.valid)
-        metrics |= episode_metrics(final, traj)
-        metrics["beta1"] = beta1
         metrics["grad_norm"] = jnp.sqrt(sum(jnp.sum(g * g) for g in jax.tree.leaves(grads)))
         new_state = TrainState(
             params=params,
@@ -207,8 +231,59 @@ class Stage:
 
     def run_chunk(self, state: TrainState, expert_params: Params | None, length: int):
         """`length` iterations as one `lax.scan`: (state, metrics [length, ...]). Jit it
-        with `length` static."""
-        return jax.lax.scan(lambda s, _: self.update(s, expert_params), state, None, length)
+        with `length` static. With `num_devices` > 1 the scan runs data-parallel under
+        `shard_map` on `mesh()`: state and expert replicated, the batch split."""
+
+        def scan(state, expert_params):
+            return jax.lax.scan(lambda s, _: self.update(s, expert_params), state, None, length)
+
+        if self.config.num_devices == 1:
+            return scan(state, expert_params)
+        # check_vma=False: gradients of the replicated parameters stay per device (no
+        # implicit sum over devices); `reduce_over_devices` averages them exactly once.
+        return jax.shard_map(
+            scan, mesh=self.mesh(), in_specs=(P(), P()), out_specs=(P(), P()), check_vma=False
+        )(state, expert_params)
+
+    # ------------------------------------------------------------------ devices
+
+    @property
+    def local_batch(self) -> int:
+        """Episodes per device and iteration: batch_size / num_devices."""
+        return self.config.batch_size // self.config.num_devices
+
+    def mesh(self) -> Mesh:
+        """The 1-D mesh (axis `AXIS`) of the first `num_devices` local devices."""
+        n, devices = self.config.num_devices, jax.local_devices()
+        if n > len(devices):
+            raise ValueError(device_count_message(n, len(devices)))
+        return Mesh(np.asarray(devices[:n]), (AXIS,))
+
+    def replicate(self, tree):
+        """`tree` placed on every device of `mesh()` (unchanged with one device)."""
+        if self.config.num_devices == 1:
+            return tree
+        return jax.device_put(tree, NamedSharding(self.mesh(), P()))
+
+
+def reduce_over_devices(grads, metrics):
+    """Means over the devices of `AXIS` (the longest episode: its max), inside
+    `shard_map`. Each device's gradient is of its own mean loss, so their mean is the
+    gradient of the mean of the per-device losses."""
+    grads = jax.lax.pmean(grads, AXIS)
+    metrics = {
+        k: jax.lax.pmax(v, AXIS) if k == "max_decisions" else jax.lax.pmean(v, AXIS)
+        for k, v in metrics.items()
+    }
+    return grads, metrics
+
+
+def device_count_message(wanted: int, available: int) -> str:
+    return (
+        f"num_devices must be <= the {available} local device(s); got {wanted} (on CPU, "
+        f"start Python with XLA_FLAGS=--xla_force_host_platform_device_count={wanted} to "
+        "split the host into that many devices)"
+    )
 
 
 def episode_metrics(final, traj) -> dict[str, jax.Array]:
