@@ -176,6 +176,8 @@ def _train(args) -> int:
     from jaxvrp.train.run import make_train
 
     config = config_from_args(args)
+    if config.num_devices > 1:
+        split_cpu_devices(config.num_devices)
     trainer = make_train(config, args.expert)
     print(
         f"jaxvrp train: stage {config.stage}, preset {args.preset}, "
@@ -231,6 +233,22 @@ def build_parser() -> argparse.ArgumentParser:
     _train_parser(sub)
     _plot_parser(sub)
     return parser
+
+
+def split_cpu_devices(n: int) -> None:
+    """Lets `--num-devices N` run data-parallel on a CPU host: jax's CPU platform is
+    split into N devices (`jax_num_cpu_devices`, the in-process form of XLA_FLAGS=
+    --xla_force_host_platform_device_count=N), unless XLA_FLAGS already sets a count or
+    jax has started (then the devices are what they are, and `make_train` says if too
+    few). A GPU or TPU platform is not affected."""
+    import jax
+
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return
+    try:
+        jax.config.update("jax_num_cpu_devices", max(n, jax.config.jax_num_cpu_devices))
+    except RuntimeError:  # jax's backends are already up
+        pass
 
 
 def main(argv: list[str] | None = None) -> int:

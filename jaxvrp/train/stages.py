@@ -281,8 +281,9 @@ def reduce_over_devices(grads, metrics):
 def device_count_message(wanted: int, available: int) -> str:
     return (
         f"num_devices must be <= the {available} local device(s); got {wanted} (on CPU, "
-        f"start Python with XLA_FLAGS=--xla_force_host_platform_device_count={wanted} to "
-        "split the host into that many devices)"
+        f"split the host into {wanted} devices before jax starts: XLA_FLAGS=--xla_force_"
+        f"host_platform_device_count={wanted}, or jax.config.update('jax_num_cpu_devices', "
+        f"{wanted}) right after `import jax`; the jaxvrp command does this itself)"
     )
 
 
