@@ -1,5 +1,6 @@
-"""Run by `test_train.py` in a subprocess with two host devices (XLA_FLAGS must be set
-before jax starts, so it cannot run in the suite's own process). Prints one JSON object:
+"""Run by `test_train.py` in a subprocess, split into two host devices the way the
+`jaxvrp` command does it (before jax starts, so not in the suite's own process). Prints
+one JSON object:
 a two-device MACOPO iteration against the same iteration assembled by hand from the two
 devices' own gradients, and a two-device run resumed after its first iteration against
 an uninterrupted one."""
@@ -15,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxvrp import EnvConfig, ModelConfig, PolicyModel
+from jaxvrp.cli import split_cpu_devices
 from jaxvrp.train import TrainConfig, make_train
 from jaxvrp.train import checkpoint as ckpt
 from jaxvrp.train.stages import Stage
@@ -29,6 +31,7 @@ def equal(a, b) -> bool:
 
 
 def main() -> None:
+    split_cpu_devices(2)
     assert jax.local_device_count() == 2, jax.devices()
     env = EnvConfig(num_customers=6, num_vehicles=3)
     # The smallest model (compile time is most of this check's time).

@@ -223,17 +223,13 @@ def test_a_run_killed_mid_run_resumes_to_bit_identical_parameters(expert_run, ca
 
 
 def test_data_parallel_averages_the_devices_gradients_once_and_resumes_exactly(cache_dir):
-    """Two host devices (a subprocess: the device count is fixed when jax starts): a
+    """Two host devices (a subprocess: the count is fixed when jax starts; split as the
+    `jaxvrp` command splits them, `split_cpu_devices`): a
     MACOPO iteration equals the one assembled by hand from each device's own gradient,
     averaged (a sum, or a second mean, would scale the gradient norm by 2 or 1/2), the
     two devices play different episodes, and a two-device run resumed after its first
     iteration ends bit-identical to an uninterrupted one."""
-    env = {
-        **os.environ,
-        "JAX_COMPILATION_CACHE_DIR": str(cache_dir),
-        "JAX_PLATFORMS": "cpu",
-        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
-    }
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache_dir), "JAX_PLATFORMS": "cpu"}
     script = os.path.join(os.path.dirname(__file__), "data_parallel_check.py")
     proc = subprocess.run(
         [sys.executable, script], env=env, capture_output=True, text=True, timeout=400
