@@ -98,7 +98,7 @@ class Stage:
     # ------------------------------------------------------------------ one iteration
 
     def sample_ks(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """Per-instance k1, k2 [B], each uniform on its range. Consumes `key`."""
+        """Per-instance k1, k2 [local_batch], each uniform on its range. Consumes `key`."""
         (k1_lo, k1_hi), (k2_lo, k2_hi) = self.config.ks
         b = self.local_batch
         a, c = jax.random.split(key)
@@ -191,7 +191,7 @@ class Stage:
         `num_devices` > 1 this runs on every device of `mesh()` (inside `run_chunk`'s
         `shard_map`): each device plays its own `local_batch` episodes (its key folded
         with its index) and the gradients and metrics are averaged over the devices once
-        (`reduce`), so every device applies the same update to the same parameters."""
+        (`reduce_over_devices`), so every device applies the same update to the same parameters."""
         cfg = self.config
         key = jax.random.wrap_key_data(state.key)
         key, k_collect = jax.random.split(key)
