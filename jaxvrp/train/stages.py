@@ -191,7 +191,8 @@ class Stage:
         `num_devices` > 1 this runs on every device of `mesh()` (inside `run_chunk`'s
         `shard_map`): each device plays its own `local_batch` episodes (its key folded
         with its index) and the gradients and metrics are averaged over the devices once
-        (`reduce_over_devices`), so every device applies the same update to the same parameters."""
+        (`reduce_over_devices`), so every device applies the same update to the same
+        parameters."""
         cfg = self.config
         key = jax.random.wrap_key_data(state.key)
         key, k_collect = jax.random.split(key)
