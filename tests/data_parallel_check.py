@@ -1,6 +1,6 @@
 """Run by `test_train.py` in a subprocess, split into two host devices the way the
-`jaxvrp` command does it (before jax starts, so not in the suite's own process). Prints
-one JSON object:
+`jaxvrp` command does it (before jax starts, so not in the suite's own process), with
+the directory for its runs as its argument. Prints one JSON object:
 a two-device MACOPO iteration against the same iteration assembled by hand from the two
 devices' own gradients, and a two-device run resumed after its first iteration against
 an uninterrupted one."""
@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import sys
-import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +23,11 @@ from jaxvrp.train.stages import Stage
 
 def max_abs_diff(a, b) -> float:
     return max(jax.tree.leaves(jax.tree.map(lambda x, y: float(jnp.max(jnp.abs(x - y))), a, b)))
+
+
+def checksum(tree) -> float:
+    """The sum of |x| over every leaf, in float64 (identical for identical leaves)."""
+    return float(sum(np.abs(np.asarray(x, np.float64)).sum() for x in jax.tree.leaves(tree)))
 
 
 def equal(a, b) -> bool:
@@ -74,14 +78,14 @@ def main() -> None:
     run = TrainConfig.preset(
         "cpu", "expert", iterations=2, chunk_iterations=1, checkpoint_every=1, **base
     )
-    with tempfile.TemporaryDirectory() as tmp:
-        whole = make_train(run).run(f"{tmp}/whole", progress=False)
-        short = dict(run.__dict__, iterations=1)
-        make_train(TrainConfig(**short)).run(f"{tmp}/cut", progress=False)
-        resumed = make_train(run).run(f"{tmp}/cut", resume=True, progress=False)
-        restored = ckpt.restore_checkpoint(f"{tmp}/cut", jax.eval_shape(make_train(run).init_state))
-        out["resume_equal"] = equal(whole.params, resumed.params)
-        out["restored_equal"] = equal(whole.params, restored.params)
+    tmp = sys.argv[1]  # the test loads `whole` again, on one device
+    whole = make_train(run).run(f"{tmp}/whole", progress=False)
+    make_train(TrainConfig(**dict(run.__dict__, iterations=1))).run(f"{tmp}/cut", progress=False)
+    resumed = make_train(run).run(f"{tmp}/cut", resume=True, progress=False)
+    restored = ckpt.restore_checkpoint(f"{tmp}/cut", jax.eval_shape(make_train(run).init_state))
+    out["resume_equal"] = equal(whole.params, resumed.params)
+    out["restored_equal"] = equal(whole.params, restored.params)
+    out["params_checksum"] = checksum(whole.params)
     json.dump(out, sys.stdout)
 
 

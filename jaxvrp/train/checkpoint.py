@@ -176,14 +176,23 @@ def latest_iteration(run_dir: Path) -> int | None:
 def restore_checkpoint(run_dir: Path, target: TrainState, iteration: int | None = None):
     """The `TrainState` of the latest complete checkpoint (or of `iteration`), restored
     into the structure of `target` (shapes and dtypes; e.g. `jax.eval_shape` of the
-    stage's `init`). `ValueError` if there is none or it cannot be read."""
+    stage's `init`), on the shardings of `target`'s arrays, else on this process's
+    first device: a checkpoint of a data-parallel run (saved replicated over its
+    devices) loads on any device count. `ValueError` if there is none or it cannot be
+    read."""
     import orbax.checkpoint as ocp
 
     run_dir = Path(run_dir)
     step = latest_iteration(run_dir) if iteration is None else iteration
     if step is None:
         raise ValueError(f"{run_dir}: no complete checkpoint in {run_dir / CHECKPOINTS}")
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+    def leaf(x):
+        sharding = getattr(x, "sharding", None)
+        return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding or device)
+
+    abstract = jax.tree.map(leaf, target)
     try:
         with _manager(run_dir, read_only=True) as mngr:
             state = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
