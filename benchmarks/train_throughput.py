@@ -88,7 +88,9 @@ def measure(model_name: str, stage: str, args, trained) -> dict:
     from jaxvrp.train.stages import Stage
 
     # "2-devices": the batch split over the host's devices (TrainConfig.num_devices).
-    devices = jax.device_count() if args.worker == "2-devices" else 1
+    devices = 2 if args.worker == "2-devices" else 1
+    if jax.device_count() < devices:
+        raise RuntimeError(f"setup {args.worker} has {jax.device_count()} device(s)")
     config = stage_config(model_name, stage, args.batch, devices)
     expert_stage = Stage.create(stage_config(model_name, "expert", args.batch))
     stage_obj = Stage.create(config, expert_stage.model)

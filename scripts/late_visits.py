@@ -14,22 +14,25 @@ from __future__ import annotations
 
 import argparse
 import itertools
+from pathlib import Path
 
 import jax
 import numpy as np
 
 from jaxvrp import VRPTW, ModelPolicy, PolicyModel, load_policy, rollout
 from jaxvrp.env.constants import EXPIRED, LATE
-from jaxvrp.train.checkpoint import read_config
+from jaxvrp.train.checkpoint import SHIPPED, read_config
 
 BINS = (-np.inf, 0.0, 5.0, 10.0, 20.0, 40.0, np.inf)
 
 
 def decisions(run_dir: str, num_instances: int, seed: int):
     """(slack [I, T], chosen [I, T], late [I, T], expired [I]) of the run's greedy policy
-    with the view it was trained for."""
+    with the largest view it was trained for (k1 = K1, k2 = K2). `run_dir` is a run
+    directory or the name of a shipped policy."""
     cfg, params, _ = load_policy(run_dir)
-    model = PolicyModel.create(read_config(run_dir).model, cfg)
+    path = Path(run_dir) if Path(run_dir).exists() else SHIPPED / run_dir
+    model = PolicyModel.create(read_config(path).model, cfg)
     env = VRPTW(cfg)
     policy = ModelPolicy(model, params, greedy=True, record_logits=False)
     keys = jax.random.split(jax.random.key(seed), num_instances)

@@ -49,7 +49,17 @@ def main() -> None:
     state = stage.init(jax.random.key(0))
 
     chunk = jax.jit(lambda s, e: stage.run_chunk(s, e, 1))
-    new, metrics = chunk(stage.replicate(state), stage.replicate(expert_params))
+    expert_on_both = stage.replicate(expert_params)
+    new, metrics = chunk(stage.replicate(state), expert_on_both)
+    # The state that shard_map returns as replicated must be the same on both devices
+    # (out_specs P() would silently keep device 0's copy): after two iterations, every
+    # leaf (parameters, optimiser states, log beta1, key) is equal shard by shard.
+    after_two, _ = chunk(new, expert_on_both)
+    replicas_equal = all(
+        all(np.array_equal(x.addressable_shards[0].data, sh.data) for sh in x.addressable_shards)
+        and len(x.addressable_shards) == 2
+        for x in jax.tree.leaves(after_two)
+    )
 
     # By hand, on one device: each device's gradient from its own folded key, averaged.
     key = jax.random.wrap_key_data(state.key)
@@ -70,7 +80,13 @@ def main() -> None:
         "params_diff": max_abs_diff(new.params, ref.params),
         "update_size": max_abs_diff(ref.params, state.params),
         "devices_differ": max_abs_diff(per_device[0][0], per_device[1][0]),
+        "max_decisions": [
+            float(metrics["max_decisions"][0]),
+            max(float(m["max_decisions"]) for _, m in per_device),
+        ],
         "local_batch": int(stage.sample_ks(jax.random.key(0))[0].shape[0]),
+        "replicas_equal": bool(replicas_equal),
+        "log_beta1_moved_twice": float(after_two.log_beta1) != float(new.log_beta1),
     }
 
     # A two-device run (expert stage, trainer path: replicate, save, restore) resumed

@@ -176,8 +176,8 @@ def latest_iteration(run_dir: Path) -> int | None:
 def restore_checkpoint(run_dir: Path, target: TrainState, iteration: int | None = None):
     """The `TrainState` of the latest complete checkpoint (or of `iteration`), restored
     into the structure of `target` (shapes and dtypes; e.g. `jax.eval_shape` of the
-    stage's `init`), on the shardings of `target`'s arrays, else on this process's
-    first device: a checkpoint of a data-parallel run (saved replicated over its
+    stage's `init`), on the shardings of `target`'s arrays, else on jax's default
+    device: a checkpoint of a data-parallel run (saved replicated over its
     devices) loads on any device count. `ValueError` if there is none or it cannot be
     read."""
     import orbax.checkpoint as ocp
@@ -186,7 +186,10 @@ def restore_checkpoint(run_dir: Path, target: TrainState, iteration: int | None 
     step = latest_iteration(run_dir) if iteration is None else iteration
     if step is None:
         raise ValueError(f"{run_dir}: no complete checkpoint in {run_dir / CHECKPOINTS}")
-    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    default = jax.config.jax_default_device  # None, a Device or a platform name
+    if default is None or isinstance(default, str):
+        default = jax.local_devices(backend=default)[0]
+    device = jax.sharding.SingleDeviceSharding(default)
 
     def leaf(x):
         sharding = getattr(x, "sharding", None)

@@ -39,9 +39,13 @@ class TrainConfig:
       batch_size: episodes per iteration, over all devices.
       num_devices: local devices the batch is split over (data parallelism, each
         device `batch_size / num_devices` episodes; 1 = one device, the exact
-        single-device program). Part of the run: a different split draws other
-        episodes. On CPU, more than one needs XLA_FLAGS=
-        --xla_force_host_platform_device_count=N set before jax starts.
+        single-device program). Each device's loss is a mean over its own live
+        decisions (advantages normalised over them too) and the devices' gradients are
+        averaged, so it is the mean of per-device losses, not one mean over the whole
+        batch. Part of the run: a different split draws other episodes. On CPU the host
+        is split into N devices before jax starts (XLA_FLAGS=
+        --xla_force_host_platform_device_count=N or jax_num_cpu_devices; the `jaxvrp`
+        command does it itself).
       iterations: iterations of the whole stage (`epochs * iterations_per_epoch` in the
         paper's terms).
       iterations_per_epoch: for reporting only (the paper's epoch is 2,500 iterations).

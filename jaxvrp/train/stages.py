@@ -107,8 +107,9 @@ class Stage:
         return k1, k2
 
     def collect(self, params: Params, key: jax.Array):
-        """A batch of fresh episodes played by the sampling policy. Consumes `key`.
-        Returns (initial states [B], final states [B], trajectory [B, T])."""
+        """This device's batch of fresh episodes played by the sampling policy. Consumes
+        `key`. Returns (initial states [b], final states [b], trajectory [b, T]), b =
+        `local_batch`."""
         env, stage2 = self.env, self.config.stage != "expert"
         k_reset, k_ks, k_roll = jax.random.split(key, 3)
         k1, k2 = self.sample_ks(k_ks)
