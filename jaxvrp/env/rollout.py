@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple, Protocol
 
 import jax
@@ -138,10 +139,17 @@ def rollout(
 
 
 def batch_reset(env: VRPTW, key: jax.Array, batch_size: int, k1, k2) -> tuple[State, TimeStep]:
-    """`batch_size` fresh episodes: `env.reset` vmapped. k1, k2 are scalars or [B]
-    arrays (per-instance k). Consumes `key`."""
+    """`batch_size` fresh episodes: `env.reset` vmapped (and jitted, so that a call
+    outside `jit` compiles one program instead of dispatching every operation of the
+    generator and the observation one by one). k1, k2 are scalars or [B] arrays
+    (per-instance k), checked when concrete. Consumes `key`."""
     env.check_k(k1, k2)
     keys = jax.random.split(key, batch_size)
     k1 = jnp.broadcast_to(jnp.asarray(k1, jnp.int32), (batch_size,))
     k2 = jnp.broadcast_to(jnp.asarray(k2, jnp.int32), (batch_size,))
+    return _reset_many(env, keys, k1, k2)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _reset_many(env: VRPTW, keys: jax.Array, k1: jax.Array, k2: jax.Array):
     return jax.vmap(env.reset)(keys, k1, k2)
