@@ -187,7 +187,7 @@ def render(res: dict, anchor: dict | None) -> str:
         ]
         for r in res["rows"]
     ]
-    peaks = ", ".join(f"{k} {v:.1f}" for k, v in res["peak_gflops_by_setup"].items())
+    peaks = ", ".join(f"{k} {v['peak_gflops']:.1f}" for k, v in res["by_setup"].items())
     text = (
         f"CPU: {m['cpu']} ({m['cpu_count']} cores), jax {m['jax']} on {m['backend']}. "
         f"N={N}, M={M}, batch {res['rows'][0]['batch'] if res['rows'] else '-'}. Setups, "
@@ -238,13 +238,12 @@ def main() -> None:
     ]  # fmt: skip
     if args.trained:
         extra += ["--trained", str(args.trained)]
-    res: dict = {"rows": [], "peak_gflops_by_setup": {}, "by_setup": {}}
+    res: dict = {"rows": [], "by_setup": {}}
     for setup in args.setups:
         _log(f"setup {setup} ...")
         part = run_worker(__file__, setup, extra)
         res["machine"] = part["machine"]
         res["rows"] += part["rows"]
-        res["peak_gflops_by_setup"][setup] = part["peak_gflops"]
         res["by_setup"][setup] = {k: part[k] for k in ("machine", "devices", "peak_gflops")}
     anchor = None
     if not args.no_anchor:

@@ -14,14 +14,13 @@ from __future__ import annotations
 
 import argparse
 import itertools
-from pathlib import Path
 
 import jax
 import numpy as np
 
 from jaxvrp import VRPTW, ModelPolicy, PolicyModel, load_policy, rollout
 from jaxvrp.env.constants import EXPIRED, LATE
-from jaxvrp.train.checkpoint import SHIPPED, read_config
+from jaxvrp.train.checkpoint import read_config, run_path
 
 BINS = (-np.inf, 0.0, 5.0, 10.0, 20.0, 40.0, np.inf)
 
@@ -31,8 +30,7 @@ def decisions(run_dir: str, num_instances: int, seed: int):
     with the largest view it was trained for (k1 = K1, k2 = K2). `run_dir` is a run
     directory or the name of a shipped policy."""
     cfg, params, _ = load_policy(run_dir)
-    path = Path(run_dir) if Path(run_dir).exists() else SHIPPED / run_dir
-    model = PolicyModel.create(read_config(path).model, cfg)
+    model = PolicyModel.create(read_config(run_path(run_dir)).model, cfg)
     env = VRPTW(cfg)
     policy = ModelPolicy(model, params, greedy=True, record_logits=False)
     keys = jax.random.split(jax.random.key(seed), num_instances)

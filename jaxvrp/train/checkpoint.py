@@ -215,6 +215,21 @@ def abstract_state(config: TrainConfig):
 # ---------------------------------------------------------------- load_policy
 
 
+def run_path(run_dir_or_name: str | os.PathLike) -> Path:
+    """The directory of a run: `run_dir_or_name` itself if it exists, else the policy of
+    that name that ships with jaxvrp (`shipped_policies()`); `ValueError` if neither."""
+    path = Path(run_dir_or_name)
+    if path.exists():
+        return path
+    name = str(run_dir_or_name)
+    if name not in shipped_policies():
+        raise ValueError(
+            f"{name}: no such run directory, and no policy of that name ships with "
+            f"jaxvrp (shipped: {', '.join(shipped_policies()) or 'none'})"
+        )
+    return SHIPPED / name
+
+
 def load_policy(run_dir_or_name: str | os.PathLike):
     """(env_config, params, apply) of the latest complete checkpoint of a run directory
     of any stage, or of a policy that ships with jaxvrp by name (`shipped_policies()`;
@@ -223,15 +238,7 @@ def load_policy(run_dir_or_name: str | os.PathLike):
     observation) -> (logits [1+K2], value [])` the pure single-observation contract.
     Unpickles nothing; a missing, partial or incompatible directory raises
     `ValueError` naming what is wrong."""
-    path = Path(run_dir_or_name)
-    if not path.exists():
-        name = str(run_dir_or_name)
-        if name not in shipped_policies():
-            raise ValueError(
-                f"{name}: no such run directory, and no policy of that name ships with "
-                f"jaxvrp (shipped: {', '.join(shipped_policies()) or 'none'})"
-            )
-        path = SHIPPED / name
+    path = run_path(run_dir_or_name)
     config = read_config(path)
     state = restore_checkpoint(path, abstract_state(config))
     model = PolicyModel.create(config.model, config.stage_env)

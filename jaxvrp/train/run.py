@@ -26,7 +26,7 @@ import numpy as np
 from jaxvrp.policy.model import PolicyModel
 from jaxvrp.train import checkpoint as ckpt
 from jaxvrp.train.config import TrainConfig
-from jaxvrp.train.stages import Stage, TrainState, device_count_message
+from jaxvrp.train.stages import Stage, TrainState, check_device_count
 
 # Shown on the progress bar, in this order, when the stage reports them.
 PROGRESS_FIELDS = ("reward", "loss", "kl", "beta1")
@@ -181,8 +181,7 @@ def make_train(config: TrainConfig, expert_dir: str | os.PathLike | None = None)
     checkpoint) and checks it matches (N, M, the rest of the instance distribution, the
     model); `ValueError` names what is wrong."""
     config = dataclasses.replace(config, model=config.model.resolved())
-    if config.num_devices > jax.local_device_count():
-        raise ValueError(device_count_message(config.num_devices, jax.local_device_count()))
+    check_device_count(config.num_devices)
     needs_expert = config.stage == "macopo" or config.init_from_expert
     if not needs_expert:
         if expert_dir is not None:

@@ -256,10 +256,8 @@ class Stage:
 
     def mesh(self) -> Mesh:
         """The 1-D mesh (axis `AXIS`) of the first `num_devices` local devices."""
-        n, devices = self.config.num_devices, jax.local_devices()
-        if n > len(devices):
-            raise ValueError(device_count_message(n, len(devices)))
-        return Mesh(np.asarray(devices[:n]), (AXIS,))
+        check_device_count(self.config.num_devices)
+        return Mesh(np.asarray(jax.local_devices()[: self.config.num_devices]), (AXIS,))
 
     def replicate(self, tree):
         """`tree` placed on every device of `mesh()` (unchanged with one device)."""
@@ -280,8 +278,12 @@ def reduce_over_devices(grads, metrics):
     return grads, metrics
 
 
-def device_count_message(wanted: int, available: int) -> str:
-    return (
+def check_device_count(wanted: int) -> None:
+    """`ValueError` unless this process has at least `wanted` local devices."""
+    available = jax.local_device_count()
+    if wanted <= available:
+        return
+    raise ValueError(
         f"num_devices must be <= the {available} local device(s); got {wanted} (on CPU, "
         f"split the host into {wanted} devices before jax starts: XLA_FLAGS=--xla_force_"
         f"host_platform_device_count={wanted}, or jax.config.update('jax_num_cpu_devices', "
