@@ -3,6 +3,7 @@
 from jaxvrp.env.config import EnvConfig
 from jaxvrp.env.constants import DEPOT, EXPIRED, HIDDEN, LATE, PENDING, SERVED, STATUS_NAMES
 from jaxvrp.env.dynamics import VRPTW
+from jaxvrp.env.files import read_instance
 from jaxvrp.env.heuristics import (
     heuristic_policies,
     make_earliest_due_feasible,
@@ -11,6 +12,7 @@ from jaxvrp.env.heuristics import (
 )
 from jaxvrp.env.rollout import Policy, Trajectory, batch_reset, rollout
 from jaxvrp.env.types import Instance, Observation, State, TimeStep
+from jaxvrp.eval import k_sweep
 from jaxvrp.policy.config import ModelConfig
 from jaxvrp.policy.model import (
     ModelPolicy,
@@ -45,6 +47,7 @@ __all__ = [
     "Trajectory",
     "batch_reset",
     "heuristic_policies",
+    "k_sweep",
     "load_policy",
     "make_earliest_due_feasible",
     "make_greedy_policy",
@@ -53,5 +56,6 @@ __all__ = [
     "make_sampling_policy",
     "make_train",
     "random_policy",
+    "read_instance",
     "rollout",
 ]

@@ -1,4 +1,4 @@
-"""The `jaxvrp` command line: `jaxvrp train ...` and `jaxvrp plot ...`.
+"""The `jaxvrp` command line: `jaxvrp train ...`, `jaxvrp evaluate ...` and `jaxvrp plot ...`.
 
 Every field of `TrainConfig` is an option (`--learning-rate 3e-4`), and so is every field
 of its `EnvConfig` (`--env.num-customers 20`) and `ModelConfig` (`--model.embed-dim 64`);
@@ -192,6 +192,181 @@ def _train(args) -> int:
     return 0
 
 
+def _evaluate_parser(sub):
+    p = sub.add_parser(
+        "evaluate",
+        help="k-sweep of trained runs against the baselines",
+        description="The k-sweep (SPEC section 6): trained runs (directories or shipped "
+        "names) on a fixed set of instances for every view of the grid (k1 = 1..M-1 at "
+        "k2 = N; k2 up to N at k1 = M-1), with the FO expert, the heuristics and "
+        "optionally the PyVRP hindsight reference on the same instances. Writes "
+        "sweep.json, sweep.csv, sweep.md and the plots (Figs. 4 and 5, TV distance).",
+    )
+    p.add_argument("runs", nargs="+", help="run directories or shipped policy names")
+    p.add_argument("--out", type=Path, default=Path("evaluation"), help="output folder")
+    p.add_argument("--instances", type=int, default=1000, help="instances per problem size")
+    p.add_argument("--seed", type=int, default=12345, help="of the fixed instance set")
+    p.add_argument(
+        "--sizes",
+        type=int,
+        nargs="+",
+        default=[50, 100],
+        metavar="N",
+        help="customers per instance (default: 50 100)",
+    )
+    p.add_argument(
+        "--k2",
+        type=int,
+        nargs="+",
+        metavar="K2",
+        help="the k2 grid (default: ten values evenly spaced up to N); values "
+        "above a size's N are left out for that size",
+    )
+    p.add_argument(
+        "--expert",
+        help="FO expert run (default: the one the first run was "
+        "trained against, or the run itself for an expert run)",
+    )
+    p.add_argument(
+        "--samples",
+        type=int,
+        default=1,
+        help="1 = greedy decoding; S > 1 = best of S sampled episodes",
+    )
+    p.add_argument("--no-baselines", action="store_true", help="skip the heuristics")
+    p.add_argument(
+        "--hindsight",
+        type=float,
+        metavar="SECONDS",
+        help="add the PyVRP hindsight reference, SECONDS per instance (needs the hindsight extra)",
+    )
+    p.add_argument("--workers", type=int, default=1, help="processes for the hindsight solver")
+    p.add_argument(
+        "--file",
+        type=Path,
+        nargs="+",
+        metavar="PATH",
+        help="Solomon or VRPLIB files to sweep instead of generated instances",
+    )
+    p.add_argument("--vehicles", type=int, default=10, help="fleet size for --file")
+    p.add_argument("--speed-std", type=float, default=0.0, help="travel noise for --file")
+    p.add_argument("--label", nargs="+", help="names of the runs in tables and plots")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(handler=_evaluate)
+
+
+def _evaluate(args) -> int:
+    import time
+
+    import jax
+
+    from jaxvrp.env.files import read_instance
+    from jaxvrp.eval.report import markdown_table, write_sweep
+    from jaxvrp.eval.sweep import (
+        EXPERT,
+        SweepResult,
+        add_ratios,
+        default_expert,
+        k_grid,
+        k_sweep,
+        load_for,
+        sweep_instances,
+    )
+
+    for name, value, lo in (
+        ("--instances", args.instances, 1),
+        ("--samples", args.samples, 1),
+        ("--workers", args.workers, 1),
+        ("--vehicles", args.vehicles, 1),
+    ):
+        if value < lo:
+            raise ValueError(f"{name} must be >= {lo}; got {value}")
+    if args.hindsight is not None and not args.hindsight > 0:
+        raise ValueError(f"--hindsight must be > 0 seconds; got {args.hindsight}")
+    labels = args.label or [str(r) for r in args.runs]
+    if len(labels) != len(args.runs):
+        raise ValueError(f"--label needs one name per run ({len(args.runs)}); got {len(labels)}")
+    expert = args.expert if args.expert is not None else default_expert(args.runs[0])
+    if expert is None:
+        print("no FO expert found for the first run (--expert): no ratios, no TV distance")
+    t0 = time.perf_counter()
+    progress = not args.no_progress
+    if args.file:
+        rows, rewards, timings = [], {}, []
+        for path in args.file:
+            cfg, instance = read_instance(
+                path, args.vehicles, args.speed_std, jax.random.key(args.seed)
+            )
+            instances = jax.tree.map(lambda x: x[None], instance)
+            hs = None
+            if args.hindsight is not None:
+                from jaxvrp.eval.hindsight import hindsight_reference
+
+                hs = hindsight_reference(cfg, instances, args.hindsight, progress=progress)
+            views = k_grid(
+                cfg, None if args.k2 is None else [k for k in args.k2 if k <= cfg.num_customers]
+            )
+            loaded = [load_for(r, cfg, lab) for r, lab in zip(args.runs, labels, strict=True)]
+            ref = None if expert is None else load_for(expert, cfg, EXPERT)
+            res = sweep_instances(
+                path.stem,
+                cfg,
+                instances,
+                loaded,
+                ref,
+                views=views,
+                samples=args.samples,
+                baselines=not args.no_baselines,
+                hindsight=hs,
+                seed=args.seed,
+                progress=progress,
+            )
+            rows += res.rows
+            rewards.update(res.rewards)
+            timings += res.timings
+        add_ratios(rows)
+        result = SweepResult(rows, rewards, timings)
+    else:
+        k2_values = None
+        if args.k2 is not None:
+            k2_values = {n: [k for k in args.k2 if k <= n] for n in args.sizes}
+        result = k_sweep(
+            args.runs,
+            sizes=args.sizes,
+            num_instances=args.instances,
+            seed=args.seed,
+            k2_values=k2_values,
+            expert=expert,
+            samples=args.samples,
+            baselines=not args.no_baselines,
+            hindsight_time=args.hindsight,
+            hindsight_workers=args.workers,
+            labels=labels,
+            progress=progress,
+        )
+    settings = {
+        "runs": [str(r) for r in args.runs],
+        "labels": labels,
+        "expert": expert,
+        "instances": args.instances,
+        "seed": args.seed,
+        "sizes": args.sizes,
+        "k2": args.k2,
+        "samples": args.samples,
+        "baselines": not args.no_baselines,
+        "hindsight_s": args.hindsight,
+        "files": [str(f) for f in args.file or []],
+        "vehicles": args.vehicles if args.file else None,
+        "speed_std": args.speed_std if args.file else None,
+        "device": f"{jax.devices()[0].platform} x{jax.local_device_count()}",
+        "seconds": time.perf_counter() - t0,
+    }
+    paths = write_sweep(result, args.out, settings)
+    print(markdown_table(result.rows))
+    print(f"\n{settings['seconds']:.0f} s; wrote " + ", ".join(str(p) for p in paths))
+    return 0
+
+
 def _plot_parser(sub):
     p = sub.add_parser(
         "plot",
@@ -231,6 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     _train_parser(sub)
+    _evaluate_parser(sub)
     _plot_parser(sub)
     return parser
 
@@ -255,7 +431,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        if args.command == "train":
+        if args.command in ("train", "evaluate"):
             enable_compilation_cache()
         return args.handler(args)
     except ValueError as e:

@@ -1,0 +1,230 @@
+"""The perfect-information (hindsight) reference: each instance, with its realised travel
+speeds and reveal times known in advance, solved as a prize-collecting VRP with hard
+time windows by PyVRP (the optional extra `jaxvrp[hindsight]`), and its routes replayed
+through the environment, so that the environment itself scores them.
+
+This is the information relaxation of the paper's Theorem 2 made concrete: no policy
+that learns the speeds only by travelling can beat the true hindsight optimum. PyVRP is a
+heuristic solver stopped after a time limit, so its value is a *reference* (a feasible
+hindsight plan, usually near the optimum), not a proven upper bound.
+
+The model, per instance (all of PyVRP's data are integers: times in 1/100 minute):
+- one depot, N optional clients; a client's prize is `price + penalty` (visiting it on
+  time instead of leaving it to expire gains both), scaled by 10^6 so that one more
+  client always outweighs the distance term, which only breaks ties;
+- one vehicle type and one routing profile per vehicle m: the travel time from node i to
+  customer n is dist(i, n) / speed[m, n], rounded up; returns to the depot cost nothing
+  (vehicles need not return);
+- windows [ready, due] on the start of service (earliest rounded up, latest down),
+  service times rounded up, reveal times as release times (rounded up).
+Rounding only ever makes the plan later than the environment's clock, and waiting is
+free, so a replayed route keeps every window it keeps in PyVRP.
+
+The replay (`RoutePolicy`) sends each vehicle, whenever it acts, to the next customer of
+its route; a vehicle at the depot waits there while a customer of its remaining route is
+still hidden (PyVRP's release times make a route start after all its reveals); a vehicle
+whose route is done goes back to the depot and finishes.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import math
+import multiprocessing
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from jaxvrp.env.config import EnvConfig
+from jaxvrp.env.constants import EXPIRED, HIDDEN, LATE, PENDING, SERVED
+from jaxvrp.env.dynamics import VRPTW
+from jaxvrp.env.rollout import rollout
+from jaxvrp.env.types import Instance
+
+SCALE = 100  # PyVRP time units per minute
+PRIZE_SCALE = 10**6
+
+
+def _pyvrp():
+    try:
+        import pyvrp
+        import pyvrp.stop
+    except ImportError as e:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "the hindsight reference needs PyVRP: pip install 'jaxvrp[hindsight]' "
+            "(or pip install pyvrp)"
+        ) from e
+    return pyvrp
+
+
+def solve_routes(
+    instance: dict[str, np.ndarray], config: EnvConfig, time_limit: float, seed: int = 0
+) -> list[list[int]]:
+    """PyVRP's routes for ONE instance (NumPy arrays of the `Instance` fields): for each
+    vehicle m the customer nodes (1..N) it visits, in order."""
+    pyvrp = _pyvrp()
+    n, m_count = config.num_customers, config.num_vehicles
+    xy = np.concatenate([instance["depot_xy"][None], instance["customer_xy"]], 0).astype(float)
+    dist = np.sqrt(((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1))  # [N+1, N+1]
+    speed = np.asarray(instance["speed"], float)  # [M, N+1]
+    model = pyvrp.Model()
+    locations = [model.add_location(float(x), float(y)) for x, y in xy]
+    model.add_depot(locations[0])
+    profiles = [model.add_profile() for _ in range(m_count)]
+    for profile in profiles:
+        model.add_vehicle_type(num_available=1, profile=profile, unit_distance_cost=1)
+    prize = round((config.price + config.penalty) * PRIZE_SCALE)
+    for j in range(n):
+        model.add_client(
+            locations[j + 1],
+            service_duration=math.ceil(float(instance["service"][j]) * SCALE),
+            tw_early=math.ceil(float(instance["ready"][j]) * SCALE),
+            tw_late=math.floor(float(instance["due"][j]) * SCALE),
+            release_time=math.ceil(float(instance["reveal"][j]) * SCALE),
+            prize=prize,
+            required=False,
+        )
+    dist_units = np.ceil(dist * SCALE).astype(np.int64)
+    for vehicle, profile in enumerate(profiles):
+        travel = np.ceil(dist * SCALE / speed[vehicle][None, :]).astype(np.int64)
+        for i in range(n + 1):
+            for j in range(n + 1):
+                if i == j:
+                    continue
+                to_depot = j == 0
+                model.add_edge(
+                    locations[i],
+                    locations[j],
+                    distance=0 if to_depot else int(dist_units[i, j]),
+                    duration=0 if to_depot else int(travel[i, j]),
+                    profile=profile,
+                )
+    result = model.solve(pyvrp.stop.MaxRuntime(time_limit), seed=seed, display=False)
+    routes: list[list[int]] = [[] for _ in range(m_count)]
+    for route in result.best.routes():
+        routes[route.vehicle_type()] = [int(a.idx) + 1 for a in route.schedule() if a.is_client()]
+    return routes
+
+
+def routes_array(routes: list[list[int]], num_customers: int) -> np.ndarray:
+    """[M, N+1] int32: each vehicle's route padded with 0 (at least one 0 at the end)."""
+    out = np.zeros((len(routes), num_customers + 1), np.int32)
+    for m, route in enumerate(routes):
+        out[m, : len(route)] = route
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class RoutePolicy:
+    """A rollout policy that follows fixed routes. Carry: (`routes` [M, N+1], the
+    position of each vehicle in its route [M]); start with `init_carry(routes)` for a
+    batch of routes [B, M, N+1]. Reads the full state (the plan is made in hindsight)."""
+
+    def init_carry(self, routes: jax.Array):
+        return routes, jnp.zeros(routes.shape[:2], jnp.int32)
+
+    def __call__(self, key, state, timestep, carry):
+        del key, timestep
+        routes, position = carry
+        v = state.vehicle
+        route = routes[v]
+        nxt = route[position[v]]
+        status = jnp.concatenate([jnp.full((1,), SERVED, jnp.int32), state.status])  # node order
+        remaining = (jnp.arange(route.shape[0]) >= position[v]) & (route > 0)
+        hidden_ahead = jnp.any(remaining & (status[route] == HIDDEN))
+        at_depot = state.vehicle_node[v] == 0
+        wait = at_depot & hidden_ahead
+        go = (nxt > 0) & (status[nxt] == PENDING) & ~wait
+        # A route customer that is no longer pending (cannot happen on a feasible plan)
+        # is skipped: the vehicle returns to the depot and takes the next one later.
+        skip = (nxt > 0) & (status[nxt] != PENDING) & (status[nxt] != HIDDEN)
+        node = jnp.where(go, nxt, 0)
+        position = position.at[v].add((go | skip).astype(jnp.int32))
+        return node, {}, (routes, position)
+
+
+def replay(config: EnvConfig, instances: Instance, routes: np.ndarray) -> dict[str, np.ndarray]:
+    """Scores routes [I, M, N+1] on `instances` [I] in the environment (full view):
+    per-instance reward, served, late, expired, and invalid (actions outside the mask,
+    0 on a valid plan)."""
+    env = VRPTW(dataclasses.replace(config, max_k1=None, max_k2=None))
+    policy = RoutePolicy()
+    m, n = config.num_vehicles, config.num_customers
+
+    @jax.jit
+    def run(instances, routes):
+        states, timesteps = jax.vmap(env.init, in_axes=(0, None, None))(instances, m - 1, n)
+        final, _, traj = rollout(
+            env, policy, jax.random.key(0), states, timesteps, policy.init_carry(routes)
+        )
+        return {
+            "reward": final.total_reward,
+            "served": jnp.sum(final.status == SERVED, -1),
+            "late": jnp.sum(final.status == LATE, -1),
+            "expired": jnp.sum(final.status == EXPIRED, -1),
+            "invalid": jnp.sum(traj.invalid_action & traj.valid, -1),
+        }
+
+    return jax.tree.map(np.asarray, run(instances, jnp.asarray(routes)))
+
+
+def _solve_one(args):
+    instance, config, time_limit, seed = args
+    t0 = time.perf_counter()
+    routes = solve_routes(instance, config, time_limit, seed)
+    return routes_array(routes, config.num_customers), time.perf_counter() - t0
+
+
+def hindsight_reference(
+    config: EnvConfig,
+    instances: Instance,
+    time_limit: float = 1.0,
+    *,
+    workers: int = 1,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """The hindsight reference of every instance [I]: PyVRP with `time_limit` seconds
+    per instance (in `workers` processes), replayed in the environment. Returns the
+    replay's per-instance arrays (reward, served, late, expired, invalid), the routes
+    [I, M, N+1] and `seconds_per_instance` (the solver's wall time, mean)."""
+    if not (time_limit > 0):
+        raise ValueError(f"time_limit must be > 0 seconds; got {time_limit!r}")
+    if not (isinstance(workers, int) and workers >= 1):
+        raise ValueError(f"workers must be an int >= 1; got {workers!r}")
+    _pyvrp()
+    arrays = jax.tree.map(np.asarray, instances)
+    num = arrays.ready.shape[0]
+    jobs = [
+        (
+            {f.name: getattr(arrays, f.name)[i] for f in dataclasses.fields(Instance)},
+            config,
+            time_limit,
+            seed,
+        )
+        for i in range(num)
+    ]
+    bar = tqdm(total=num, desc="hindsight (PyVRP)", unit="inst", disable=not progress)
+    if workers == 1:
+        results = []
+        for job in jobs:
+            results.append(_solve_one(job))
+            bar.update(1)
+    else:
+        spawn = multiprocessing.get_context("spawn")  # JAX threads do not survive fork
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=spawn) as pool:
+            results = []
+            for r in pool.map(_solve_one, jobs, chunksize=4):
+                results.append(r)
+                bar.update(1)
+    bar.close()
+    routes = np.stack([r[0] for r in results])
+    out = replay(config, instances, routes)
+    out["routes"] = routes
+    out["seconds_per_instance"] = float(np.mean([r[1] for r in results]))
+    return out

@@ -1,0 +1,495 @@
+"""The k-sweep (SPEC section 6): how much reward a vehicle loses when it sees only its k
+nearest neighbours, for trained policies and the baselines, on one fixed set of
+instances.
+
+Every method and every view runs on the same instances (common random numbers: the
+travel speeds and reveal times are part of an `Instance`, drawn once from the set's
+seed). k1 and k2 are per-instance data in the state, so one program per method and
+problem size serves the whole grid: it is compiled once (ahead of time, timed apart) and
+then called for every view.
+
+Grid (`k_grid`): k1 in 1..M-1 with k2 = N (axis "k1", the paper's Fig. 4), and k2 in a
+grid up to N with k1 = M-1 (axis "k2", Fig. 5). The FO expert and the hindsight
+reference do not depend on k and are evaluated once per problem size (axis "full").
+
+Per method and view: mean total reward with its 95% confidence interval, mean served /
+late / expired counts, the ratio to the FO expert on the same instances, the fraction of
+the hindsight reference when one is given, and for a learned PO policy the
+total-variation distance between its action distribution and the expert's on the states
+it visits (the paper's Theorem 1 quantity): both distributions over node ids 0..N, the
+expert's over its full view, so its mass on customers the PO policy cannot see counts.
+The PO policy's distribution is its softmax whatever the decoding (greedy decoding picks
+its argmax); "mean" is over all live decisions of all instances, "max" the largest.
+
+Decoding is greedy by default; with `samples` S > 1 each instance keeps the best of S
+sampled episodes (its served / late / expired from that episode), and the TV distance is
+taken over the decisions of all S episodes.
+
+A learned policy evaluated on another problem size (trained on N = 50, evaluated on
+N = 100) or on a file keeps the feature scales it was trained with (lengths divided by
+its training grid size, times by its training horizon), so that a minute means what it
+meant in training.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from jaxvrp.env.config import EnvConfig
+from jaxvrp.env.constants import EXPIRED, LATE, SERVED
+from jaxvrp.env.dynamics import VRPTW
+from jaxvrp.env.heuristics import heuristic_policies
+from jaxvrp.env.rollout import rollout
+from jaxvrp.env.types import Instance, State
+from jaxvrp.eval.stats import mean_ci
+from jaxvrp.policy.model import ModelPolicy, PolicyModel, slot_nodes
+from jaxvrp.train.checkpoint import load_policy, read_config, run_path
+
+EXPERT = "FO expert"
+HINDSIGHT = "hindsight"
+
+
+@dataclasses.dataclass(frozen=True)
+class View:
+    """One point of the grid: `axis` "k1" (k1 varies, k2 = N), "k2" (k2 varies,
+    k1 = M-1) or "full" (the FO expert and the hindsight reference)."""
+
+    axis: str
+    k1: int
+    k2: int
+
+
+def default_k2_values(num_customers: int) -> list[int]:
+    """Ten evenly spaced k2 up to N (5, 10, ..., 50 for N = 50; 10, ..., 100 for 100)."""
+    return sorted({max(1, round(num_customers * i / 10)) for i in range(1, 11)})
+
+
+def k_grid(config: EnvConfig, k2_values: Sequence[int] | None = None) -> list[View]:
+    """The sweep's views for `config`: k1 = 1..M-1 at k2 = N, then `k2_values` (default
+    `default_k2_values(N)`) at k1 = M-1. A k2 outside 1..N raises `ValueError`."""
+    m, n = config.num_vehicles, config.num_customers
+    k2_values = default_k2_values(n) if k2_values is None else sorted(set(k2_values))
+    bad = [k for k in k2_values if not (isinstance(k, (int, np.integer)) and 1 <= k <= n)]
+    if bad:
+        raise ValueError(f"k2 values must be ints in [1, {n}] (N = {n}); got {bad}")
+    return [View("k1", k1, n) for k1 in range(1, m)] + [
+        View("k2", m - 1, int(k)) for k in k2_values
+    ]
+
+
+def fixed_instances(config: EnvConfig, num_instances: int, seed: int) -> Instance:
+    """`num_instances` instances [I] of `config`'s generator from `seed`: the same set
+    for every method and view (and for every call with the same arguments)."""
+    if not (isinstance(num_instances, int) and num_instances >= 1):
+        raise ValueError(f"num_instances must be an int >= 1; got {num_instances!r}")
+    keys = jax.random.split(jax.random.key(seed), num_instances)
+    return jax.jit(jax.vmap(VRPTW(config).generate))(keys)
+
+
+# ------------------------------------------------------------------ TV distance
+
+
+def node_probabilities(logits: jax.Array, nodes: jax.Array, num_nodes: int) -> jax.Array:
+    """[num_nodes]: the distribution softmax(`logits` [S]) moved from action slots onto
+    the node ids `nodes` [S] (0 = depot). Masked slots (`finfo.min`) carry exactly 0."""
+    probs = jax.nn.softmax(logits)
+    return jnp.zeros((num_nodes,), probs.dtype).at[nodes].add(probs)
+
+
+def tv_distance(p: jax.Array, q: jax.Array) -> jax.Array:
+    """Total-variation distance 0.5 * sum |p - q| of two distributions over the last axis."""
+    return 0.5 * jnp.sum(jnp.abs(p - q), axis=-1)
+
+
+@dataclasses.dataclass(frozen=True)
+class CompareWithExpert:
+    """A rollout policy: acts as `policy` (a PO `ModelPolicy` recording its logits) and
+    records, per decision, `tv` [], the TV distance between its distribution and the FO
+    expert's over node ids. The expert only watches; it changes no decision."""
+
+    policy: ModelPolicy
+    expert: PolicyModel
+    expert_params: Any
+
+    def init_carry(self, state: State):
+        expert_caches = jax.vmap(self.expert.init_cache, in_axes=(None, 0))(
+            self.expert_params, state.instance
+        )
+        return self.policy.init_carry(state), expert_caches
+
+    def __call__(self, key, state, timestep, carry):
+        po_carry, expert_cache = carry
+        node, info, po_carry = self.policy(key, state, timestep, po_carry)
+        full = VRPTW(self.expert.env_config).observe_full(state)
+        expert_logits, _ = self.expert.apply_cached(self.expert_params, expert_cache, full)
+        num_nodes = state.status.shape[0] + 1
+        p = node_probabilities(info["logits"], info["nodes"], num_nodes)
+        q = node_probabilities(expert_logits, slot_nodes(full), num_nodes)
+        return node, {"tv": tv_distance(p, q)}, (po_carry, expert_cache)
+
+
+# ------------------------------------------------------------------ evaluation
+
+
+def make_evaluator(env: VRPTW, build: Callable[[Any], Any], samples: int = 1) -> Callable:
+    """`run(params, key, instances [I], k1 [I], k2 [I]) -> {name: [I]}` (unjitted): the
+    episodes on `instances`, with per-instance views, of the rollout policy
+    `build(params)` (an object with `__call__` and, if it has a per-episode cache,
+    `init_carry`). Parameters are an argument, so runs of one model share a compiled
+    program. Keys: reward, served, late, expired, decisions (live decisions), and
+    tv_sum, tv_max where the policy records `tv`. With `samples` S > 1 the best of S
+    episodes per instance (the policy must sample), decisions and TV over all S."""
+    if not (isinstance(samples, int) and samples >= 1):
+        raise ValueError(f"samples must be an int >= 1; got {samples!r}")
+
+    def once(params, key, instances, k1, k2):
+        policy = build(params)
+        states, timesteps = jax.vmap(env.init)(instances, k1, k2)
+        carry = policy.init_carry(states) if hasattr(policy, "init_carry") else None
+        final, _, traj = rollout(env, policy, key, states, timesteps, carry)
+        out = {
+            "reward": final.total_reward,
+            "served": jnp.sum(final.status == SERVED, axis=-1),
+            "late": jnp.sum(final.status == LATE, axis=-1),
+            "expired": jnp.sum(final.status == EXPIRED, axis=-1),
+            "decisions": jnp.sum(traj.valid, axis=-1),
+        }
+        if isinstance(traj.info, dict) and "tv" in traj.info:
+            tv = jnp.where(traj.valid, traj.info["tv"], 0.0)
+            out["tv_sum"], out["tv_max"] = tv.sum(-1), tv.max(-1)
+        return out
+
+    def run(params, key, instances, k1, k2):
+        if samples == 1:
+            return once(params, key, instances, k1, k2)
+        outs = jax.lax.map(
+            lambda k: once(params, k, instances, k1, k2), jax.random.split(key, samples)
+        )  # [S, I]
+        best = jnp.argmax(outs["reward"], axis=0)  # the first best sample
+        res = {
+            name: jnp.take_along_axis(outs[name], best[None], axis=0)[0]
+            for name in ("reward", "served", "late", "expired")
+        }
+        res["decisions"] = outs["decisions"].sum(0)
+        if "tv_sum" in outs:
+            res["tv_sum"], res["tv_max"] = outs["tv_sum"].sum(0), outs["tv_max"].max(0)
+        return res
+
+    return run
+
+
+def model_policy_builder(model: PolicyModel, view: str, greedy: bool) -> Callable:
+    """`build(params)` of a `ModelPolicy` (no logits recorded) for `make_evaluator`."""
+    return lambda params: ModelPolicy(model, params, view=view, greedy=greedy, record_logits=False)
+
+
+def compared_policy_builder(model: PolicyModel, expert: PolicyModel, greedy: bool) -> Callable:
+    """`build((params, expert_params))` of a PO `ModelPolicy` watched by the expert
+    (`CompareWithExpert`) for `make_evaluator`."""
+
+    def build(both):
+        params, expert_params = both
+        return CompareWithExpert(ModelPolicy(model, params, greedy=greedy), expert, expert_params)
+
+    return build
+
+
+@dataclasses.dataclass(frozen=True)
+class LoadedPolicy:
+    """A trained run ready for evaluation at one problem size."""
+
+    label: str
+    model: PolicyModel
+    params: Any
+    stage: str
+
+
+def load_for(run: str, config: EnvConfig, label: str | None = None) -> LoadedPolicy:
+    """The policy of `run` (a run directory or shipped name) built for `config`'s
+    problem size with full buffers (K1 = M-1, K2 = N), keeping the feature scales of its
+    training (see the module docstring)."""
+    train_cfg = read_config(run_path(run))
+    _, params, _ = load_policy(run)
+    trained = train_cfg.env
+    model_env = dataclasses.replace(
+        config,
+        max_k1=None,
+        max_k2=None,
+        horizon=trained.horizon,
+        grid_size=trained.grid_size,
+        price=trained.price,
+    )
+    model = PolicyModel.create(train_cfg.model, model_env)
+    return LoadedPolicy(label or str(run), model, params, train_cfg.stage)
+
+
+def default_expert(run: str) -> str | None:
+    """The FO expert to compare `run` with: itself for an expert run, else the expert
+    its stage 2 was trained against (run.json), if that directory or name still exists."""
+    import json
+
+    path = run_path(run)
+    if read_config(path).stage == "expert":
+        return str(run)
+    info_file = path / "run.json"
+    expert = json.loads(info_file.read_text()).get("expert_dir") if info_file.exists() else None
+    if expert is None:
+        return None
+    try:
+        return str(run_path(expert))
+    except ValueError:
+        return None
+
+
+def summarise(res: dict[str, np.ndarray]) -> dict[str, float]:
+    """Row fields of one method at one view from its per-instance results."""
+    mean, half = mean_ci(res["reward"])
+    row = {
+        "mean": mean,
+        "ci95": half,
+        "served": float(np.mean(res["served"])),
+        "late": float(np.mean(res["late"])),
+        "expired": float(np.mean(res["expired"])),
+        "decisions": float(np.mean(res["decisions"])),
+    }
+    if "tv_sum" in res:
+        row["tv_mean"] = float(np.sum(res["tv_sum"]) / max(1, np.sum(res["decisions"])))
+        row["tv_max"] = float(np.max(res["tv_max"]))
+    return row
+
+
+@dataclasses.dataclass
+class SweepResult:
+    """Rows (one per problem set, method and view) and the per-instance rewards behind
+    them (`rewards[(set, method, k1, k2)]` [I]), with the timings of each method."""
+
+    rows: list[dict[str, Any]]
+    rewards: dict[tuple[str, str, int, int], np.ndarray]
+    timings: list[dict[str, Any]]
+
+
+def sweep_instances(
+    set_name: str,
+    config: EnvConfig,
+    instances: Instance,
+    policies: Sequence[LoadedPolicy],
+    expert: LoadedPolicy | None = None,
+    *,
+    views: Sequence[View] | None = None,
+    samples: int = 1,
+    baselines: bool = True,
+    hindsight: dict[str, np.ndarray] | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> SweepResult:
+    """The sweep of `policies` (and the expert, the heuristics unless `baselines` is
+    False, and a precomputed hindsight result {reward, served, late, expired} [I]) on
+    `instances` [I] of `config` at `views` (default `k_grid(config)`). Each method is
+    compiled once for the set; `seed` drives sampling (and the random baseline)."""
+    cfg = dataclasses.replace(config, max_k1=None, max_k2=None)
+    env = VRPTW(cfg)
+    views = k_grid(cfg) if views is None else list(views)
+    num = int(instances.ready.shape[0])
+    m, n = cfg.num_vehicles, cfg.num_customers
+    key = jax.random.key(seed)
+    greedy = samples == 1
+    # (label, kind, program key, builder, params, views, samples)
+    jobs: list[tuple[str, str, Any, Callable, Any, list[View], int]] = []
+    if expert is not None:
+        jobs.append(
+            (
+                EXPERT,
+                "expert",
+                ("fo", expert.model),
+                model_policy_builder(expert.model, "fo", greedy),
+                expert.params,
+                [View("full", m - 1, n)],
+                samples,
+            )
+        )
+    for p in policies:
+        if expert is None:
+            build, params = model_policy_builder(p.model, "po", greedy), p.params
+        else:
+            build = compared_policy_builder(p.model, expert.model, greedy)
+            params = (p.params, expert.params)
+        jobs.append((p.label, "policy", ("po", p.model), build, params, views, samples))
+    if baselines:  # deterministic except `random`, which samples from `seed`
+        for name, h in heuristic_policies(cfg).items():
+            jobs.append((name, "baseline", name, lambda _, h=h: h, None, views, 1))
+
+    rows, rewards, timings, programs = [], {}, [], {}
+    total = sum(len(job[5]) for job in jobs)
+    bar = tqdm(total=total, desc=f"sweep {set_name}", unit="view", disable=not progress)
+    for label, kind, program, build, params, job_views, job_samples in jobs:
+        k = jnp.zeros((num,), jnp.int32)
+        t0 = time.perf_counter()
+        if program not in programs:  # one compile per model and set, shared by its runs
+            run = make_evaluator(env, build, job_samples)
+            programs[program] = jax.jit(run).lower(params, key, instances, k, k).compile()
+        compiled = programs[program]
+        compile_s = time.perf_counter() - t0
+        run_s, done = 0.0, {}
+        for view in job_views:
+            if (view.k1, view.k2) not in done:
+                k1 = jnp.full((num,), view.k1, jnp.int32)
+                k2 = jnp.full((num,), view.k2, jnp.int32)
+                t0 = time.perf_counter()
+                res = jax.tree.map(np.asarray, compiled(params, key, instances, k1, k2))
+                run_s += time.perf_counter() - t0
+                done[(view.k1, view.k2)] = res
+            res = done[(view.k1, view.k2)]
+            rewards[(set_name, label, view.k1, view.k2)] = res["reward"]
+            rows.append(
+                {
+                    "set": set_name,
+                    "N": n,
+                    "M": m,
+                    "method": label,
+                    "kind": kind,
+                    "axis": view.axis,
+                    "k1": view.k1,
+                    "k2": view.k2,
+                    **summarise(res),
+                }
+            )
+            bar.update(1)
+        timings.append(
+            {
+                "set": set_name,
+                "method": label,
+                "compile_s": compile_s,
+                "run_s": run_s,
+                "views_run": len(done),
+                "instances": num,
+            }
+        )
+    bar.close()
+    if hindsight is not None:
+        res = {
+            name: np.asarray(hindsight[name]) for name in ("reward", "served", "late", "expired")
+        }
+        if res["reward"].shape != (num,):
+            raise ValueError(
+                f"hindsight results must hold one value per instance ({num}); "
+                f"got shape {res['reward'].shape}"
+            )
+        res["decisions"] = np.zeros(num)
+        rewards[(set_name, HINDSIGHT, m - 1, n)] = res["reward"]
+        row = {
+            "set": set_name,
+            "N": n,
+            "M": m,
+            "method": HINDSIGHT,
+            "kind": "reference",
+            "axis": "full",
+            "k1": m - 1,
+            "k2": n,
+            **summarise(res),
+        }
+        del row["decisions"]
+        rows.append(row)
+    add_ratios(rows)
+    return SweepResult(rows, rewards, timings)
+
+
+def add_ratios(rows: list[dict[str, Any]]) -> None:
+    """Adds `ratio_to_expert` and `fraction_of_hindsight` (ratios of mean rewards on the
+    same instances) to every row of a set that has an expert / hindsight row."""
+    for set_name in {r["set"] for r in rows}:
+        of_set = [r for r in rows if r["set"] == set_name]
+        refs = {r["method"]: r["mean"] for r in of_set if r["method"] in (EXPERT, HINDSIGHT)}
+        for r in of_set:
+            if EXPERT in refs and refs[EXPERT] != 0:
+                r["ratio_to_expert"] = r["mean"] / refs[EXPERT]
+            if HINDSIGHT in refs and refs[HINDSIGHT] != 0:
+                r["fraction_of_hindsight"] = r["mean"] / refs[HINDSIGHT]
+
+
+def k_sweep(
+    runs: Sequence[str],
+    *,
+    sizes: Sequence[int] = (50, 100),
+    num_instances: int = 1000,
+    seed: int = 12345,
+    k2_values: dict[int, Sequence[int]] | None = None,
+    expert: str | None = None,
+    samples: int = 1,
+    baselines: bool = True,
+    hindsight_time: float | None = None,
+    hindsight_workers: int = 1,
+    env_config: EnvConfig | None = None,
+    labels: Sequence[str] | None = None,
+    progress: bool = True,
+) -> SweepResult:
+    """The full protocol of SPEC section 6 for trained `runs` (directories or shipped
+    names): for each problem size N in `sizes`, `num_instances` instances of the
+    generator (the first run's training distribution, or `env_config`'s, with N
+    customers) drawn from `seed`, every view of `k_grid` (`k2_values[N]` if given), the
+    FO `expert` (default: `default_expert` of the first run), the heuristics, and with
+    `hindsight_time` the PyVRP reference (seconds per instance). Sets are named "N=50"."""
+    if not runs:
+        raise ValueError("k_sweep needs at least one run")
+    labels = list(labels) if labels is not None else [str(r) for r in runs]
+    if len(labels) != len(runs):
+        raise ValueError(f"{len(labels)} labels for {len(runs)} runs")
+    base = env_config if env_config is not None else read_config(run_path(runs[0])).env
+    expert = expert if expert is not None else default_expert(runs[0])
+    rows, rewards, timings = [], {}, []
+    for size in sizes:
+        if not (isinstance(size, int) and size >= 1):
+            raise ValueError(f"sizes must be ints >= 1 (customers per instance); got {size!r}")
+        cfg = dataclasses.replace(base, num_customers=size, max_k1=None, max_k2=None)
+        set_name = f"N={size}"
+        instances = fixed_instances(cfg, num_instances, seed)
+        views = k_grid(cfg, None if k2_values is None else k2_values.get(size))
+        loaded = [load_for(r, cfg, label) for r, label in zip(runs, labels, strict=True)]
+        ref = None if expert is None else load_for(expert, cfg, EXPERT)
+        hs = None
+        if hindsight_time is not None:
+            from jaxvrp.eval.hindsight import hindsight_reference
+
+            t0 = time.perf_counter()
+            hs = hindsight_reference(
+                cfg, instances, hindsight_time, workers=hindsight_workers, progress=progress
+            )
+            timings.append(
+                {
+                    "set": set_name,
+                    "method": HINDSIGHT,
+                    "compile_s": 0.0,
+                    "run_s": time.perf_counter() - t0,
+                    "views_run": 1,
+                    "instances": num_instances,
+                    "solver_s_per_instance": hs["seconds_per_instance"],
+                    "time_limit_s": hindsight_time,
+                    "workers": hindsight_workers,
+                    "invalid_actions": int(np.sum(hs["invalid"])),
+                    "late": int(np.sum(hs["late"])),
+                }
+            )
+        result = sweep_instances(
+            set_name,
+            cfg,
+            instances,
+            loaded,
+            ref,
+            views=views,
+            samples=samples,
+            baselines=baselines,
+            hindsight=hs,
+            seed=seed,
+            progress=progress,
+        )
+        rows += result.rows
+        rewards.update(result.rewards)
+        timings += result.timings
+    return SweepResult(rows, rewards, timings)

@@ -1,0 +1,345 @@
+"""Evaluation: the k-sweep (common instances, TV distance, confidence intervals), the
+hindsight reference and its replay, and the instance files.
+
+One small sweep (N = 8, M = 3, 12 instances; module fixture) serves the sweep tests: the
+PO policy program is compiled once and shared by the two runs in it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import TINY_CONFIG
+
+from jaxvrp import EXPIRED, SERVED, VRPTW, EnvConfig, heuristic_policies, rollout
+from jaxvrp.env.files import read_instance
+from jaxvrp.eval.hindsight import RoutePolicy, replay, routes_array
+from jaxvrp.eval.stats import mean_ci
+from jaxvrp.eval.sweep import (
+    EXPERT,
+    fixed_instances,
+    k_grid,
+    load_for,
+    node_probabilities,
+    sweep_instances,
+    tv_distance,
+)
+
+SMALL = EnvConfig(num_customers=8, num_vehicles=3)
+NUM = 12
+SEED = 7
+
+
+@pytest.fixture(scope="module")
+def small_sweep():
+    instances = fixed_instances(SMALL, NUM, SEED)
+    po = load_for("cpu-macopo-k20", SMALL, "macopo")
+    same_as_expert = load_for("cpu-expert", SMALL, "expert as PO policy")
+    expert = load_for("cpu-expert", SMALL, EXPERT)
+    views = k_grid(SMALL, [2, 8])
+    result = sweep_instances(
+        "small", SMALL, instances, [po, same_as_expert], expert, views=views, progress=False
+    )
+    return instances, views, result
+
+
+def _row(result, method, k1, k2):
+    """The row of a method at a view (the full view sits on both axes: the first)."""
+    return next(r for r in result.rows if r["method"] == method and (r["k1"], r["k2"]) == (k1, k2))
+
+
+def test_mean_ci_on_a_known_sample():
+    mean, half = mean_ci([1.0, 2.0, 3.0, 4.0, 5.0])
+    # s = sqrt(2.5), half-width = 1.96 * s / sqrt(5)
+    assert mean == 3.0
+    assert half == pytest.approx(1.959963984540054 * math.sqrt(2.5) / math.sqrt(5), rel=1e-12)
+    assert mean_ci([4.0]) == (4.0, 0.0)
+    with pytest.raises(ValueError, match="empty"):
+        mean_ci([])
+
+
+def test_tv_distance_over_node_ids_on_a_hand_computed_case():
+    # PO policy: slots (depot, node 3, node 1, unfilled); the expert sees nodes 0..3.
+    masked = jnp.finfo(jnp.float32).min
+    po_logits = jnp.log(jnp.array([0.2, 0.5, 0.3, 1.0]))
+    po_logits = po_logits.at[3].set(masked)
+    p = node_probabilities(po_logits, jnp.array([0, 3, 1, 0]), 4)
+    np.testing.assert_allclose(p, [0.2, 0.3, 0.0, 0.5], atol=1e-6)
+    q = node_probabilities(jnp.log(jnp.array([0.1, 0.2, 0.3, 0.4])), jnp.arange(4), 4)
+    # |0.2-0.1| + |0.3-0.2| + |0-0.3| + |0.5-0.4| = 0.6; half of it. The expert's 0.3 on
+    # node 2, which the PO policy cannot see, counts in full.
+    assert float(tv_distance(p, q)) == pytest.approx(0.3, abs=1e-6)
+    assert float(tv_distance(q, q)) == 0.0
+
+
+def test_k_grid_spans_both_axes_and_rejects_k2_outside_its_range():
+    views = k_grid(SMALL, [2, 8])
+    assert [(v.axis, v.k1, v.k2) for v in views] == [
+        ("k1", 1, 8), ("k1", 2, 8), ("k2", 2, 2), ("k2", 2, 8)
+    ]  # fmt: skip
+    assert [v.k2 for v in k_grid(EnvConfig()) if v.axis == "k2"] == list(range(5, 51, 5))
+    with pytest.raises(ValueError, match=r"k2 values must be ints in \[1, 8\]"):
+        k_grid(SMALL, [0, 3])
+    with pytest.raises(ValueError, match="k2 values"):
+        k_grid(SMALL, [9])
+
+
+def test_every_method_and_view_plays_the_same_instances(small_sweep):
+    instances, views, result = small_sweep
+    again = fixed_instances(SMALL, NUM, SEED)
+    assert all(jax.tree.leaves(jax.tree.map(jnp.array_equal, instances, again)))
+    other = fixed_instances(SMALL, NUM, SEED + 1)
+    assert not jnp.array_equal(instances.speed, other.speed)
+    full = (SMALL.num_vehicles - 1, SMALL.num_customers)
+    # The expert's parameters as a PO policy at the full view play the expert's episodes:
+    # the two methods ran on the same instances, speeds included.
+    np.testing.assert_array_equal(
+        result.rewards[("small", "expert as PO policy", *full)],
+        result.rewards[("small", EXPERT, *full)],
+    )
+    # The heuristics read no vehicles, so every k1 view gives the same episodes.
+    for name in ("earliest_due_feasible", "nearest_feasible"):
+        first = result.rewards[("small", name, 1, SMALL.num_customers)]
+        for v in views:
+            if v.axis == "k1":
+                np.testing.assert_array_equal(result.rewards[("small", name, v.k1, v.k2)], first)
+    # An independent rollout of a baseline on the regenerated set gives the sweep's figures.
+    env = VRPTW(SMALL)
+    policy = heuristic_policies(SMALL)["earliest_due_feasible"]
+    states, timesteps = jax.vmap(env.init, in_axes=(0, None, None))(again, 2, 2)
+    final, _, _ = jax.jit(lambda s, t: rollout(env, policy, jax.random.key(0), s, t))(
+        states, timesteps
+    )
+    np.testing.assert_allclose(
+        result.rewards[("small", "earliest_due_feasible", 2, 2)], final.total_reward
+    )
+
+
+def test_tv_is_zero_for_identical_policies_and_grows_as_the_view_shrinks(small_sweep):
+    _, _, result = small_sweep
+    full = _row(result, "expert as PO policy", 2, 8)
+    assert full["tv_mean"] < 1e-5 and full["tv_max"] < 1e-4
+    narrow = _row(result, "expert as PO policy", 2, 2)
+    assert narrow["tv_mean"] > 0.05
+    for r in result.rows:
+        if "tv_mean" in r:
+            assert 0.0 <= r["tv_mean"] <= r["tv_max"] <= 1.0 + 1e-6
+
+
+def test_rows_hold_counts_that_add_up_and_the_ratio_to_the_expert(small_sweep):
+    _, _, result = small_sweep
+    expert = _row(result, EXPERT, 2, 8)
+    for r in result.rows:
+        # reward = served - late - expired with price = penalty = 1
+        assert r["mean"] == pytest.approx(r["served"] - r["late"] - r["expired"], abs=1e-4)
+        assert r["served"] + r["late"] + r["expired"] == pytest.approx(SMALL.num_customers)
+        assert r["ratio_to_expert"] == pytest.approx(r["mean"] / expert["mean"])
+    assert {r["kind"] for r in result.rows} == {"expert", "policy", "baseline"}
+    # one compiled program for both runs of the same model
+    timings = {t["method"]: t for t in result.timings}
+    assert timings["expert as PO policy"]["compile_s"] < 0.1 * timings["macopo"]["compile_s"]
+
+
+# ------------------------------------------------------------------ hindsight
+
+
+def test_route_replay_scores_a_hand_made_plan(tiny_instance):
+    """Vehicle 0: [3, 2, 1]; vehicle 1: [4] on the tiny instance (speed 1, depot (0, 0)).
+
+    t=0 v0 -> 3 (10 km, due 20): served, free at 14. t=0 v1 at the depot, its customer 4
+    still hidden (reveal 30): waits until 30. t=14: 2 (due 8) has expired, so v0 skips it
+    and returns to the depot (10 km), free at 24. t=24 v0 -> 1 (5 km, ready 10, due 50):
+    served. t=30 v1 -> 4: served; nothing is left. Reward 3 - 1 (the expiry) = 2.
+    """
+    routes = routes_array([[3, 2, 1], [4]], TINY_CONFIG.num_customers)
+    batch = jax.tree.map(lambda x: x[None], tiny_instance)
+    out = replay(TINY_CONFIG, batch, routes[None])
+    assert out["reward"][0] == 2.0
+    assert (out["served"][0], out["late"][0], out["expired"][0]) == (3, 0, 1)
+    assert out["invalid"][0] == 0
+    env = VRPTW(TINY_CONFIG)
+    policy = RoutePolicy()
+    state, timestep = env.init(tiny_instance, 1, 4)
+    states, timesteps = jax.tree.map(lambda x: x[None], (state, timestep))
+    final, _, traj = rollout(
+        env, policy, jax.random.key(0), states, timesteps, policy.init_carry(routes[None])
+    )
+    assert final.status[0].tolist() == [SERVED, EXPIRED, SERVED, SERVED]
+    live = traj.valid[0]
+    assert traj.action[0][live].tolist() == [3, 0, 0, 1, 4]
+    assert traj.vehicle[0][live].tolist() == [0, 1, 0, 0, 1]
+    np.testing.assert_allclose(traj.time[0][live], [0, 0, 14, 24, 30])
+
+
+def test_pyvrp_plans_keep_every_window_in_the_environment():
+    pytest.importorskip("pyvrp")
+    from jaxvrp.eval.hindsight import hindsight_reference
+
+    cfg = EnvConfig(num_customers=8, num_vehicles=2, dynamic_ratio=0.5)
+    instances = fixed_instances(cfg, 4, 3)
+    out = hindsight_reference(cfg, instances, time_limit=0.05, progress=False)
+    assert out["late"].sum() == 0 and out["invalid"].sum() == 0
+    # every planned customer is served as planned; the rest expire
+    np.testing.assert_array_equal(out["served"], (out["routes"] > 0).sum(axis=(1, 2)))
+    assert np.all(out["served"] + out["expired"] == cfg.num_customers)
+    env = VRPTW(cfg)
+    policy = heuristic_policies(cfg)["earliest_due_feasible"]
+    states, timesteps = jax.vmap(env.init, in_axes=(0, None, None))(instances, 1, 8)
+    final, _, _ = jax.jit(lambda s, t: rollout(env, policy, jax.random.key(0), s, t))(
+        states, timesteps
+    )
+    assert np.all(out["reward"] >= np.asarray(final.total_reward))
+    assert out["seconds_per_instance"] > 0
+
+
+# ------------------------------------------------------------------ files
+
+SOLOMON = """TINY
+
+VEHICLE
+NUMBER     CAPACITY
+  2         50
+
+CUSTOMER
+CUST NO.  XCOORD.   YCOORD.    DEMAND   READY TIME  DUE DATE   SERVICE   TIME
+
+    0       10       10        0           0        200         0
+    1       13       14        5          20         40        10
+    2       10       20        5           0        200         5
+    3       30       10        5          50         90        10
+"""
+
+VRPLIB = """NAME : tiny
+TYPE : VRPTW
+DIMENSION : 4
+EDGE_WEIGHT_TYPE : EUC_2D
+CAPACITY : 50
+NODE_COORD_SECTION
+1 10 10
+2 13 14
+3 10 20
+4 30 10
+DEMAND_SECTION
+1 0
+2 5
+3 5
+4 5
+TIME_WINDOW_SECTION
+1 0 200
+2 20 40
+3 0 200
+4 50 90
+SERVICE_TIME_SECTION
+1 0
+2 10
+3 5
+4 10
+DEPOT_SECTION
+1
+-1
+EOF
+"""
+
+
+@pytest.mark.parametrize("text", [SOLOMON, VRPLIB], ids=["solomon", "vrplib"])
+def test_read_instance_maps_a_file_onto_the_environment(tmp_path, text):
+    path = tmp_path / "tiny.txt"
+    path.write_text(text)
+    cfg, inst = read_instance(path, num_vehicles=4)
+    assert (cfg.num_customers, cfg.num_vehicles, cfg.horizon) == (3, 4, 200.0)
+    assert cfg.speed_std == 0.0 and cfg.dynamic_ratio == 0.0
+    np.testing.assert_array_equal(inst.depot_xy, [10, 10])
+    np.testing.assert_array_equal(inst.customer_xy, [[13, 14], [10, 20], [30, 10]])
+    np.testing.assert_array_equal(inst.ready, [20, 0, 50])
+    np.testing.assert_array_equal(inst.due, [40, 200, 90])
+    np.testing.assert_array_equal(inst.service, [10, 5, 10])
+    assert inst.has_tw.tolist() == [True, False, True]
+    np.testing.assert_array_equal(inst.speed, np.ones((4, 4)))  # exactly V
+    np.testing.assert_array_equal(inst.reveal, 0)
+    # The environment takes it as it is: customer 1 (5 km) is served on time at 20.
+    env = VRPTW(cfg)
+    state, _ = env.init(inst, 3, 3)
+    state, ts = env.step(state, 1)
+    assert float(ts.reward) == 1.0 and int(state.status[0]) == SERVED
+    assert float(state.vehicle_avail[0]) == 30.0
+
+    cfg2, noisy = read_instance(path, 4, speed_std=0.3, key=jax.random.key(0))
+    assert cfg2.speed_std == 0.3
+    speed = np.asarray(noisy.speed)
+    assert speed.shape == (4, 4) and np.all(speed >= 0.1) and speed.std() > 0.05
+
+
+def test_malformed_files_stop_with_the_file_and_the_problem_named(tmp_path):
+    def write(name, text):
+        p = tmp_path / name
+        p.write_text(text)
+        return p
+
+    with pytest.raises(ValueError, match="no such file"):
+        read_instance(tmp_path / "missing.txt", 2)
+    with pytest.raises(ValueError, match=r"neither.txt: neither a Solomon file"):
+        read_instance(write("neither.txt", "hello\n"), 2)
+    short_row = SOLOMON.replace("    3       30       10        5          50         90        10",
+                                "    3       30       10")  # fmt: skip
+    with pytest.raises(ValueError, match=r"short.txt: cannot be read as a solomon file"):
+        read_instance(write("short.txt", short_row), 2)
+    reversed_window = SOLOMON.replace("20         40", "40         20")
+    with pytest.raises(ValueError, match=r"window.txt: customer 1 has the window \[40.0, 20.0\]"):
+        read_instance(write("window.txt", reversed_window), 2)
+    two_depots = VRPLIB.replace("DEPOT_SECTION\n1\n-1", "DEPOT_SECTION\n1\n2\n-1")
+    with pytest.raises(ValueError, match=r"depots.txt: 2 depots"):
+        read_instance(write("depots.txt", two_depots), 2)
+    good = write("good.txt", SOLOMON)
+    with pytest.raises(ValueError, match=r"EnvConfig\.num_vehicles"):
+        read_instance(good, 0)
+    with pytest.raises(ValueError, match="needs a PRNG key"):
+        read_instance(good, 2, speed_std=0.2)
+    with pytest.raises(ValueError, match="speed_std"):
+        read_instance(good, 2, speed_std=-1.0)
+
+
+@pytest.mark.parametrize("name,horizon", [("R101", 230.0), ("RC101", 240.0)])
+def test_real_solomon_files_read_when_present(name, horizon):
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "shared" / "data" / "solomon" / f"{name}.txt"
+    if not path.exists():
+        pytest.skip(f"{path} not present")
+    cfg, inst = read_instance(path, num_vehicles=25)
+    assert cfg.num_customers == 100 and cfg.horizon == horizon
+    assert np.all(np.asarray(inst.due) >= np.asarray(inst.ready))
+    state, ts = VRPTW(cfg).init(inst, 24, 100)
+    assert bool(ts.observation.action_mask.any()) and not bool(state.done)
+
+
+def test_cli_evaluates_a_file_with_baselines_and_hindsight(tmp_path, capsys):
+    pytest.importorskip("pyvrp")
+    from jaxvrp.cli import main
+
+    path = tmp_path / "tiny.txt"
+    path.write_text(SOLOMON)
+    out = tmp_path / "eval"
+    args = ["evaluate", "cpu-macopo-k20", "--expert", "cpu-expert", "--file", str(path)]
+    args += ["--vehicles", "2", "--k2", "1", "3", "--hindsight", "0.05", "--out", str(out)]
+    assert main([*args, "--no-progress"]) == 0
+    data = json.loads((out / "sweep.json").read_text())
+    methods = {r["method"] for r in data["rows"]}
+    assert {"cpu-macopo-k20", EXPERT, "earliest_due_feasible", "hindsight"} <= methods
+    assert {r["set"] for r in data["rows"]} == {"tiny"}
+    views = {(r["k1"], r["k2"]) for r in data["rows"] if r["method"] == "cpu-macopo-k20"}
+    assert views == {(1, 3), (1, 1)}
+    for name in ("sweep.csv", "sweep.md", "fig4_k1_tiny.png", "fig5_k2_tiny.png", "tv_tiny.png"):
+        assert (out / name).stat().st_size > 0
+    hindsight = next(r for r in data["rows"] if r["method"] == "hindsight")
+    assert hindsight["late"] == 0 and hindsight["fraction_of_hindsight"] == 1.0
+    assert "hindsight" in capsys.readouterr().out
+    # bad values stop before any compute, with the option named
+    assert main(["evaluate", "cpu-expert", "--instances", "0"]) == 2
+    assert "--instances must be >= 1" in capsys.readouterr().err
+    assert main(["evaluate", "no-such-run", "--out", str(out)]) == 2
+    assert "no-such-run" in capsys.readouterr().err
