@@ -76,6 +76,18 @@ def timed(fn, *args, repeats: int = 5, inner: int = 1):
     return first, best, out
 
 
+def matmul_peak(n: int = 2048, repeats: int = 5) -> float:
+    """GFLOP/s of `jit(a @ b)` on n x n float32 matrices: the same-run anchor of a host
+    whose speed drifts between days."""
+    import jax
+    import jax.numpy as jnp
+
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    b = jax.random.normal(jax.random.key(1), (n, n), jnp.float32)
+    _, best, _ = timed(jax.jit(lambda a, b: a @ b), a, b, repeats=repeats)
+    return 2 * n**3 / best / 1e9
+
+
 def run_worker(script: str, setup: str, extra_args: list[str]) -> dict:
     """Runs `script --worker SETUP ...` in a fresh process with that setup's core
     pinning and XLA flags; returns the JSON it prints on its last line."""

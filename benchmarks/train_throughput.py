@@ -36,7 +36,15 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RESULTS, machine_info, markdown_table, run_worker, timed, write_results
+from common import (
+    RESULTS,
+    machine_info,
+    markdown_table,
+    matmul_peak,
+    run_worker,
+    timed,
+    write_results,
+)
 
 N, M, PO_K2 = 50, 10, 20
 STAGES = ("expert", "macopo", "mapg")
@@ -45,16 +53,6 @@ MODELS = ("default", "cpu")
 
 def _log(msg: str) -> None:
     print(f"[train_throughput] {msg}", file=sys.stderr, flush=True)
-
-
-def matmul_peak(n: int = 2048, repeats: int = 5) -> float:
-    import jax
-    import jax.numpy as jnp
-
-    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-    b = jax.random.normal(jax.random.key(1), (n, n), jnp.float32)
-    _, best, _ = timed(jax.jit(lambda a, b: a @ b), a, b, repeats=repeats)
-    return 2 * n**3 / best / 1e9
 
 
 def stage_config(model_name: str, stage: str, batch: int, num_devices: int = 1):

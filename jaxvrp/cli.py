@@ -237,8 +237,10 @@ def _evaluate_parser(sub):
     p.add_argument(
         "--hindsight",
         type=float,
+        nargs="+",
         metavar="SECONDS",
-        help="add the PyVRP hindsight reference, SECONDS per instance (needs the hindsight extra)",
+        help="add the PyVRP hindsight reference, SECONDS per instance (one value, or one "
+        "per size); kept in --out and reused by a rerun (needs the hindsight extra)",
     )
     p.add_argument("--workers", type=int, default=1, help="processes for the hindsight solver")
     p.add_argument(
@@ -281,8 +283,19 @@ def _evaluate(args) -> int:
     ):
         if value < lo:
             raise ValueError(f"{name} must be >= {lo}; got {value}")
-    if args.hindsight is not None and not args.hindsight > 0:
-        raise ValueError(f"--hindsight must be > 0 seconds; got {args.hindsight}")
+    limits = None
+    if args.hindsight is not None:
+        if not all(t > 0 for t in args.hindsight):
+            raise ValueError(f"--hindsight must be > 0 seconds; got {args.hindsight}")
+        if len(args.hindsight) == 1:
+            limits = {n: args.hindsight[0] for n in args.sizes}
+        elif len(args.hindsight) == len(args.sizes) and not args.file:
+            limits = dict(zip(args.sizes, args.hindsight, strict=True))
+        else:
+            raise ValueError(
+                f"--hindsight takes one value or one per size ({len(args.sizes)}); "
+                f"got {len(args.hindsight)}"
+            )
     labels = args.label or [str(r) for r in args.runs]
     if len(labels) != len(args.runs):
         raise ValueError(f"--label needs one name per run ({len(args.runs)}); got {len(labels)}")
@@ -299,10 +312,10 @@ def _evaluate(args) -> int:
             )
             instances = jax.tree.map(lambda x: x[None], instance)
             hs = None
-            if args.hindsight is not None:
+            if limits is not None:
                 from jaxvrp.eval.hindsight import hindsight_reference
 
-                hs = hindsight_reference(cfg, instances, args.hindsight, progress=progress)
+                hs = hindsight_reference(cfg, instances, args.hindsight[0], progress=progress)
             views = k_grid(
                 cfg, None if args.k2 is None else [k for k in args.k2 if k <= cfg.num_customers]
             )
@@ -339,7 +352,8 @@ def _evaluate(args) -> int:
             expert=expert,
             samples=args.samples,
             baselines=not args.no_baselines,
-            hindsight_time=args.hindsight,
+            hindsight_time=limits,
+            hindsight_cache=args.out,
             hindsight_workers=args.workers,
             labels=labels,
             progress=progress,

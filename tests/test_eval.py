@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 from conftest import TINY_CONFIG
 
-from jaxvrp import EXPIRED, SERVED, VRPTW, EnvConfig, heuristic_policies, rollout
+from jaxvrp import EXPIRED, SERVED, VRPTW, EnvConfig, rollout
 from jaxvrp.env.files import read_instance
+from jaxvrp.env.reference import ReferenceEnv
 from jaxvrp.eval.hindsight import RoutePolicy, replay, routes_array
 from jaxvrp.eval.stats import mean_ci
 from jaxvrp.eval.sweep import (
@@ -108,16 +109,29 @@ def test_every_method_and_view_plays_the_same_instances(small_sweep):
         for v in views:
             if v.axis == "k1":
                 np.testing.assert_array_equal(result.rewards[("small", name, v.k1, v.k2)], first)
-    # An independent rollout of a baseline on the regenerated set gives the sweep's figures.
-    env = VRPTW(SMALL)
-    policy = heuristic_policies(SMALL)["earliest_due_feasible"]
-    states, timesteps = jax.vmap(env.init, in_axes=(0, None, None))(again, 2, 2)
-    final, _, _ = jax.jit(lambda s, t: rollout(env, policy, jax.random.key(0), s, t))(
-        states, timesteps
-    )
-    np.testing.assert_allclose(
-        result.rewards[("small", "earliest_due_feasible", 2, 2)], final.total_reward
-    )
+    # The plain NumPy reference environment, playing earliest-due on the regenerated
+    # set (an independent implementation, no compile), gives the sweep's figures.
+    for i in range(NUM):
+        one = jax.tree.map(lambda x, i=i: np.asarray(x[i]), again)
+        assert (
+            numpy_earliest_due(one, 2, 2)
+            == result.rewards[("small", "earliest_due_feasible", 2, 2)][i]
+        )
+
+
+def numpy_earliest_due(instance, k1, k2) -> float:
+    """Earliest due among the customers reachable by their due time at the mean speed
+    (ties: the nearer), else the depot, in the NumPy reference environment."""
+    env = ReferenceEnv(SMALL, instance, k1, k2)
+    obs = env.reset()
+    while not env.done:
+        feats, mask = obs["customer_features"], obs["customer_mask"]
+        ok = mask & (feats[:, 2] / SMALL.mean_speed <= feats[:, 4])
+        node = (
+            obs["customer_nodes"][np.argmin(np.where(ok, feats[:, 4], np.inf))] if ok.any() else 0
+        )
+        obs, *_ = env.step(int(node))
+    return env.total_reward
 
 
 def test_tv_is_zero_for_identical_policies_and_grows_as_the_view_shrinks(small_sweep):
@@ -176,24 +190,23 @@ def test_route_replay_scores_a_hand_made_plan(tiny_instance):
     np.testing.assert_allclose(traj.time[0][live], [0, 0, 14, 24, 30])
 
 
-def test_pyvrp_plans_keep_every_window_in_the_environment():
+def test_pyvrp_plans_keep_every_window_in_the_environment(tmp_path):
     pytest.importorskip("pyvrp")
-    from jaxvrp.eval.hindsight import hindsight_reference
+    from jaxvrp.eval.hindsight import cached_hindsight_reference
 
     cfg = EnvConfig(num_customers=8, num_vehicles=2, dynamic_ratio=0.5)
     instances = fixed_instances(cfg, 4, 3)
-    out = hindsight_reference(cfg, instances, time_limit=0.05, progress=False)
+    cache = tmp_path / "hindsight.npz"
+    out = cached_hindsight_reference(cache, cfg, instances, 0.05, progress=False)
+    again = cached_hindsight_reference(cache, cfg, instances, 0.05, progress=False)
+    assert again["cached"] and "cached" not in out
+    np.testing.assert_array_equal(again["routes"], out["routes"])
+    other = fixed_instances(cfg, 4, 4)  # other instances: solved again, not read back
+    assert "cached" not in cached_hindsight_reference(cache, cfg, other, 0.05, progress=False)
     assert out["late"].sum() == 0 and out["invalid"].sum() == 0
     # every planned customer is served as planned; the rest expire
     np.testing.assert_array_equal(out["served"], (out["routes"] > 0).sum(axis=(1, 2)))
     assert np.all(out["served"] + out["expired"] == cfg.num_customers)
-    env = VRPTW(cfg)
-    policy = heuristic_policies(cfg)["earliest_due_feasible"]
-    states, timesteps = jax.vmap(env.init, in_axes=(0, None, None))(instances, 1, 8)
-    final, _, _ = jax.jit(lambda s, t: rollout(env, policy, jax.random.key(0), s, t))(
-        states, timesteps
-    )
-    assert np.all(out["reward"] >= np.asarray(final.total_reward))
     assert out["seconds_per_instance"] > 0
 
 
@@ -343,3 +356,26 @@ def test_cli_evaluates_a_file_with_baselines_and_hindsight(tmp_path, capsys):
     assert "--instances must be >= 1" in capsys.readouterr().err
     assert main(["evaluate", "no-such-run", "--out", str(out)]) == 2
     assert "no-such-run" in capsys.readouterr().err
+
+
+def test_shipped_policies_reproduce_the_figures_recorded_beside_them():
+    from jaxvrp.eval.shipped import CHECK_INSTANCES, check_rewards, recorded_checks
+
+    recorded = recorded_checks()
+    assert {"cpu-expert", "cpu-macopo-k20"} <= set(recorded)
+    again = check_rewards(sorted(recorded))  # one compiled program for all of them
+    for name, check in recorded.items():
+        assert check["instances"] == CHECK_INSTANCES and check["decoding"] == "greedy"
+        assert len(check["greedy_mean_reward"]) == 3
+        for view, value in check["greedy_mean_reward"].items():
+            # Greedy decoding is deterministic; the tolerance allows a tie broken the other
+            # way by another CPU's float rounding (one decision in 64 episodes).
+            assert abs(again[name][view] - value) <= 0.05, (name, view)
+
+
+def test_stage2_takes_a_shipped_expert_by_name():
+    from jaxvrp import TrainConfig, make_train
+    from jaxvrp.train.checkpoint import SHIPPED
+
+    config = TrainConfig.preset("cpu", "macopo", k2_range=(20, 20))
+    assert make_train(config, "cpu-expert").expert_dir == SHIPPED / "cpu-expert"

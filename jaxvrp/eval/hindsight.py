@@ -30,9 +30,12 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import hashlib
 import math
 import multiprocessing
+import os
 import time
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -228,3 +231,50 @@ def hindsight_reference(
     out["routes"] = routes
     out["seconds_per_instance"] = float(np.mean([r[1] for r in results]))
     return out
+
+
+RESULT_FIELDS = ("reward", "served", "late", "expired", "invalid", "routes")
+
+
+def cached_hindsight_reference(
+    path: str | os.PathLike | None,
+    config: EnvConfig,
+    instances: Instance,
+    time_limit: float,
+    **kwargs,
+) -> dict[str, Any]:
+    """`hindsight_reference`, kept in `path` (.npz, written atomically) and read back
+    from it when present and made for the same instances (a fingerprint of their
+    arrays) and time limit, so that a rerun or a crash after the solve loses nothing.
+    `path` None: no cache. Loading unpickles nothing (`allow_pickle=False`)."""
+    if path is None:
+        return hindsight_reference(config, instances, time_limit, **kwargs)
+    path = Path(path)
+    fingerprint = _fingerprint(instances)
+    if path.exists():
+        with np.load(path, allow_pickle=False) as data:
+            same = (
+                str(data["fingerprint"]) == fingerprint and float(data["time_limit"]) == time_limit
+            )
+            if same:
+                out = {name: data[name] for name in RESULT_FIELDS}
+                out["seconds_per_instance"] = float(data["seconds_per_instance"])
+                out["cached"] = True
+                return out
+    out = hindsight_reference(config, instances, time_limit, **kwargs)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(
+        tmp, fingerprint=np.asarray(fingerprint), time_limit=np.asarray(time_limit),
+        seconds_per_instance=np.asarray(out["seconds_per_instance"]),
+        **{name: out[name] for name in RESULT_FIELDS},
+    )  # fmt: skip
+    os.replace(tmp, path)
+    return out
+
+
+def _fingerprint(instances: Instance) -> str:
+    digest = hashlib.sha256()
+    for leaf in jax.tree.leaves(instances):
+        digest.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    return digest.hexdigest()

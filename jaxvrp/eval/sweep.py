@@ -34,8 +34,10 @@ meant in training.
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -424,8 +426,9 @@ def k_sweep(
     expert: str | None = None,
     samples: int = 1,
     baselines: bool = True,
-    hindsight_time: float | None = None,
+    hindsight_time: float | dict[int, float] | None = None,
     hindsight_workers: int = 1,
+    hindsight_cache: str | os.PathLike | None = None,
     env_config: EnvConfig | None = None,
     labels: Sequence[str] | None = None,
     progress: bool = True,
@@ -435,7 +438,9 @@ def k_sweep(
     generator (the first run's training distribution, or `env_config`'s, with N
     customers) drawn from `seed`, every view of `k_grid` (`k2_values[N]` if given), the
     FO `expert` (default: `default_expert` of the first run), the heuristics, and with
-    `hindsight_time` the PyVRP reference (seconds per instance). Sets are named "N=50"."""
+    `hindsight_time` the PyVRP reference (seconds per instance, or {N: seconds}), kept
+    in (and reused from) `hindsight_cache`, a folder, when given. Sets are named
+    "N=50"."""
     if not runs:
         raise ValueError("k_sweep needs at least one run")
     labels = list(labels) if labels is not None else [str(r) for r in runs]
@@ -454,12 +459,19 @@ def k_sweep(
         loaded = [load_for(r, cfg, label) for r, label in zip(runs, labels, strict=True)]
         ref = None if expert is None else load_for(expert, cfg, EXPERT)
         hs = None
-        if hindsight_time is not None:
-            from jaxvrp.eval.hindsight import hindsight_reference
+        limit = hindsight_time.get(size) if isinstance(hindsight_time, dict) else hindsight_time
+        if limit is not None:
+            from jaxvrp.eval.hindsight import cached_hindsight_reference
 
             t0 = time.perf_counter()
-            hs = hindsight_reference(
-                cfg, instances, hindsight_time, workers=hindsight_workers, progress=progress
+            cache = None
+            if hindsight_cache is not None:
+                name = (
+                    f"hindsight_N{size}_M{cfg.num_vehicles}_I{num_instances}_s{seed}_t{limit}.npz"
+                )
+                cache = Path(hindsight_cache) / name
+            hs = cached_hindsight_reference(
+                cache, cfg, instances, limit, workers=hindsight_workers, progress=progress
             )
             timings.append(
                 {
@@ -470,7 +482,8 @@ def k_sweep(
                     "views_run": 1,
                     "instances": num_instances,
                     "solver_s_per_instance": hs["seconds_per_instance"],
-                    "time_limit_s": hindsight_time,
+                    "time_limit_s": limit,
+                    "cached": bool(hs.get("cached", False)),
                     "workers": hindsight_workers,
                     "invalid_actions": int(np.sum(hs["invalid"])),
                     "late": int(np.sum(hs["late"])),

@@ -177,9 +177,9 @@ class Trainer:
 
 def make_train(config: TrainConfig, expert_dir: str | os.PathLike | None = None) -> Trainer:
     """A `Trainer` for `config`, everything checked before any compute: stage 2 loads
-    the frozen expert from `expert_dir` (a stage-1 run directory, its latest complete
-    checkpoint) and checks it matches (N, M, the rest of the instance distribution, the
-    model); `ValueError` names what is wrong."""
+    the frozen expert from `expert_dir` (a stage-1 run directory or the name of a shipped
+    expert, its latest complete checkpoint) and checks it matches (N, M, the rest of the
+    instance distribution, the model); `ValueError` names what is wrong."""
     config = dataclasses.replace(config, model=config.model.resolved())
     check_device_count(config.num_devices)
     needs_expert = config.stage == "macopo" or config.init_from_expert
@@ -196,6 +196,8 @@ def make_train(config: TrainConfig, expert_dir: str | os.PathLike | None = None)
             "stage 'expert' run)"
         )
     expert_dir = Path(expert_dir)
+    if not expert_dir.exists() and str(expert_dir) in ckpt.shipped_policies():
+        expert_dir = ckpt.SHIPPED / str(expert_dir)  # a shipped expert, by name
     expert_config = ckpt.read_config(expert_dir)
     if expert_config.stage != "expert":
         raise ValueError(

@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# The paper's protocol at CPU scale (benchmarks/RESULTS.md): policy 1 (k1 ~ U(1, 9),
+# k2 = 50) and policy 2 (k1 = 9, k2 ~ U(10, 50)), each trained with MACOPO and with MAPG
+# against the shipped FO expert `cpu-expert`, then both k-sweeps at N = 50 and N = 100
+# on 1,000 fixed instances with the baselines and the PyVRP hindsight reference, and the
+# training curves (Figs. 2 and 3).
+#
+#   bash benchmarks/reproduce.sh [RUNS_DIR] [OUT_DIR]
+#
+# Needs `pip install -e ".[hindsight]"`. On a 2-core CPU: about 10 minutes per MACOPO
+# run and 4 per MAPG run (two host devices), 25 minutes for the sweep (most of it the
+# hindsight solves, two processes). The FO expert is the shipped one (stage 1, cpu
+# preset, 3,000 iterations with a cosine schedule, seed 0: 27 minutes); to train it again:
+#   jaxvrp train --stage expert --preset cpu --lr-schedule cosine --seed 0 --out RUNS/cpu-expert
+# Every command continues where it stopped when run again (--resume; cached hindsight).
+set -euo pipefail
+RUNS=${1:-runs/reproduction}
+OUT=${2:-benchmarks/results/reproduction}
+mkdir -p "$RUNS" "$OUT"
+for policy in k1 k2; do
+  if [ "$policy" = k1 ]; then ranges=(--k1-range 1 9 --k2-range 50 50); else ranges=(--k1-range 9 9 --k2-range 10 50); fi
+  for stage in macopo mapg; do
+    out="$RUNS/cpu-$stage-$policy"
+    expert=(); [ "$stage" = macopo ] && expert=(--expert cpu-expert)
+    resume=(); [ -d "$out" ] && resume=(--resume)
+    jaxvrp train --stage "$stage" --preset cpu --lr-schedule cosine --iterations 800 --seed 1 \
+      --num-devices 2 "${expert[@]}" "${ranges[@]}" --out "$out" "${resume[@]}"
+  done
+done
+jaxvrp evaluate "$RUNS/cpu-macopo-k1" "$RUNS/cpu-mapg-k1" "$RUNS/cpu-macopo-k2" "$RUNS/cpu-mapg-k2" \
+  cpu-macopo-k20 --label macopo-k1 mapg-k1 macopo-k2 mapg-k2 macopo-k2=20 --expert cpu-expert \
+  --sizes 50 100 --instances 1000 --hindsight 0.3 1.0 --workers 2 --out "$OUT/sweep"
+jaxvrp plot "$RUNS/cpu-macopo-k1" "$RUNS/cpu-mapg-k1" --out "$OUT/policy1"
+jaxvrp plot "$RUNS/cpu-macopo-k2" "$RUNS/cpu-mapg-k2" --out "$OUT/policy2"
