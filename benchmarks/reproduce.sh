@@ -8,8 +8,8 @@
 #   bash benchmarks/reproduce.sh [RUNS_DIR] [OUT_DIR]
 #
 # Needs `pip install -e ".[hindsight]"`. On a 2-core CPU: about 10 minutes per MACOPO
-# run and 4 per MAPG run (two host devices), 25 minutes for the sweep (most of it the
-# hindsight solves, two processes). The FO expert is the shipped one (stage 1, cpu
+# run and 5 per MAPG run (two host devices), then per sweep (M = 10, M = 5) about 15
+# minutes of hindsight solves (two processes) and 10 of policy evaluation. The FO expert is the shipped one (stage 1, cpu
 # preset, 3,000 iterations with a cosine schedule, seed 0: 27 minutes); to train it again:
 #   jaxvrp train --stage expert --preset cpu --lr-schedule cosine --seed 0 --out RUNS/cpu-expert
 # Every command continues where it stopped when run again (--resume; cached hindsight).
@@ -30,5 +30,18 @@ done
 jaxvrp evaluate "$RUNS/cpu-macopo-k1" "$RUNS/cpu-mapg-k1" "$RUNS/cpu-macopo-k2" "$RUNS/cpu-mapg-k2" \
   cpu-macopo-k20 --label macopo-k1 mapg-k1 macopo-k2 mapg-k2 macopo-k2=20 --expert cpu-expert \
   --sizes 50 100 --instances 1000 --hindsight 0.3 1.0 --workers 2 --out "$OUT/sweep"
+# The baselines with a smaller fleet (M = 5), where the view matters more:
+jaxvrp evaluate "$RUNS/cpu-macopo-k1" "$RUNS/cpu-mapg-k1" "$RUNS/cpu-macopo-k2" "$RUNS/cpu-mapg-k2" \
+  cpu-macopo-k20 --label macopo-k1 mapg-k1 macopo-k2 mapg-k2 macopo-k2=20 --expert cpu-expert \
+  --sizes 50 100 --vehicles 5 --instances 1000 --hindsight 0.3 1.0 --workers 2 --out "$OUT/sweep-m5"
+# Real instances (Solomon R101, RC101: 100 customers, deterministic travel), if present:
+SOLOMON=${SOLOMON:-../shared/data/solomon}
+if [ -f "$SOLOMON/R101.txt" ]; then
+  jaxvrp evaluate "$RUNS/cpu-macopo-k2" "$RUNS/cpu-mapg-k2" --label macopo-k2 mapg-k2 \
+    --expert cpu-expert --file "$SOLOMON/R101.txt" "$SOLOMON/RC101.txt" --vehicles 25 \
+    --k2 10 20 40 100 --hindsight 5 --out "$OUT/solomon"
+fi
+python benchmarks/summarise_reproduction.py "$OUT/sweep/sweep.json" "$OUT/sweep-m5/sweep.json" \
+  > "$OUT/summary.md"
 jaxvrp plot "$RUNS/cpu-macopo-k1" "$RUNS/cpu-mapg-k1" --out "$OUT/policy1"
 jaxvrp plot "$RUNS/cpu-macopo-k2" "$RUNS/cpu-mapg-k2" --out "$OUT/policy2"

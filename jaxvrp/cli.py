@@ -250,7 +250,11 @@ def _evaluate_parser(sub):
         metavar="PATH",
         help="Solomon or VRPLIB files to sweep instead of generated instances",
     )
-    p.add_argument("--vehicles", type=int, default=10, help="fleet size for --file")
+    p.add_argument(
+        "--vehicles",
+        type=int,
+        help="fleet size M (default: the first run's training fleet; 10 for --file)",
+    )
     p.add_argument("--speed-std", type=float, default=0.0, help="travel noise for --file")
     p.add_argument("--label", nargs="+", help="names of the runs in tables and plots")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -258,6 +262,7 @@ def _evaluate_parser(sub):
 
 
 def _evaluate(args) -> int:
+    import dataclasses
     import time
 
     import jax
@@ -279,7 +284,7 @@ def _evaluate(args) -> int:
         ("--instances", args.instances, 1),
         ("--samples", args.samples, 1),
         ("--workers", args.workers, 1),
-        ("--vehicles", args.vehicles, 1),
+        ("--vehicles", 1 if args.vehicles is None else args.vehicles, 1),
     ):
         if value < lo:
             raise ValueError(f"{name} must be >= {lo}; got {value}")
@@ -308,7 +313,7 @@ def _evaluate(args) -> int:
         rows, rewards, timings = [], {}, []
         for path in args.file:
             cfg, instance = read_instance(
-                path, args.vehicles, args.speed_std, jax.random.key(args.seed)
+                path, args.vehicles or 10, args.speed_std, jax.random.key(args.seed)
             )
             instances = jax.tree.map(lambda x: x[None], instance)
             hs = None
@@ -343,8 +348,15 @@ def _evaluate(args) -> int:
         k2_values = None
         if args.k2 is not None:
             k2_values = {n: [k for k in args.k2 if k <= n] for n in args.sizes}
+        env_config = None
+        if args.vehicles is not None:
+            from jaxvrp.train.checkpoint import read_config, run_path
+
+            base = read_config(run_path(args.runs[0])).env
+            env_config = dataclasses.replace(base, num_vehicles=args.vehicles)
         result = k_sweep(
             args.runs,
+            env_config=env_config,
             sizes=args.sizes,
             num_instances=args.instances,
             seed=args.seed,
@@ -370,7 +382,7 @@ def _evaluate(args) -> int:
         "baselines": not args.no_baselines,
         "hindsight_s": args.hindsight,
         "files": [str(f) for f in args.file or []],
-        "vehicles": args.vehicles if args.file else None,
+        "vehicles": args.vehicles,
         "speed_std": args.speed_std if args.file else None,
         "device": f"{jax.devices()[0].platform} x{jax.local_device_count()}",
         "seconds": time.perf_counter() - t0,

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from tqdm.auto import tqdm
 
 from jaxvrp import VRPTW, EnvConfig, ModelPolicy, PolicyModel, heuristic_policies, load_policy
 from jaxvrp import rollout as shared_rollout
+from jaxvrp.eval.stats import mean_ci
 from jaxvrp.train.checkpoint import read_config
 
 
@@ -37,11 +37,6 @@ def evaluate(env: VRPTW, policy, instances, k1: int, k2: int, carry_fn=None) -> 
         return final.total_reward
 
     return np.asarray(jax.jit(run)(instances))
-
-
-def mean_ci(x: np.ndarray) -> tuple[float, float]:
-    """Mean and the half-width of its 95% confidence interval (normal approximation)."""
-    return float(np.mean(x)), float(1.96 * np.std(x, ddof=1) / math.sqrt(len(x)))
 
 
 def evaluate_runs(runs: list[tuple[str, Path]], num_instances: int, seed: int = 12345):

@@ -440,7 +440,7 @@ def k_sweep(
     FO `expert` (default: `default_expert` of the first run), the heuristics, and with
     `hindsight_time` the PyVRP reference (seconds per instance, or {N: seconds}), kept
     in (and reused from) `hindsight_cache`, a folder, when given. Sets are named
-    "N=50"."""
+    "N=50, M=10"."""
     if not runs:
         raise ValueError("k_sweep needs at least one run")
     labels = list(labels) if labels is not None else [str(r) for r in runs]
@@ -453,7 +453,7 @@ def k_sweep(
         if not (isinstance(size, int) and size >= 1):
             raise ValueError(f"sizes must be ints >= 1 (customers per instance); got {size!r}")
         cfg = dataclasses.replace(base, num_customers=size, max_k1=None, max_k2=None)
-        set_name = f"N={size}"
+        set_name = f"N={size}, M={cfg.num_vehicles}"
         instances = fixed_instances(cfg, num_instances, seed)
         views = k_grid(cfg, None if k2_values is None else k2_values.get(size))
         loaded = [load_for(r, cfg, label) for r, label in zip(runs, labels, strict=True)]
