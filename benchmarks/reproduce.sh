@@ -7,8 +7,8 @@
 #
 #   bash benchmarks/reproduce.sh [RUNS_DIR] [OUT_DIR]
 #
-# Needs `pip install -e ".[hindsight]"`. On a 2-core CPU: about 10 minutes per MACOPO
-# run and 5 per MAPG run (two host devices), then per sweep (M = 10, M = 5) about 15
+# Needs `pip install -e ".[hindsight]"`. On a 2-core CPU: 10 to 13 minutes per MACOPO
+# run and 6 per MAPG run (two host devices), then per sweep (M = 10, M = 5) about 15
 # minutes of hindsight solves (two processes) and 10 of policy evaluation. The FO expert is the shipped one (stage 1, cpu
 # preset, 3,000 iterations with a cosine schedule, seed 0: 27 minutes); to train it again:
 #   jaxvrp train --stage expert --preset cpu --lr-schedule cosine --seed 0 --out RUNS/cpu-expert

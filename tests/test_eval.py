@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from conftest import TINY_CONFIG
 
-from jaxvrp import EXPIRED, SERVED, VRPTW, EnvConfig, rollout
+from jaxvrp import EXPIRED, SERVED, VRPTW, EnvConfig, heuristic_policies, rollout
 from jaxvrp.env.files import read_instance
 from jaxvrp.env.reference import ReferenceEnv
 from jaxvrp.eval.hindsight import RoutePolicy, replay, routes_array
@@ -360,9 +360,14 @@ def test_cli_evaluates_a_file_with_baselines_and_hindsight(tmp_path, capsys):
 
 def test_shipped_policies_reproduce_the_figures_recorded_beside_them():
     from jaxvrp.eval.shipped import CHECK_INSTANCES, check_rewards, recorded_checks
+    from jaxvrp.train.checkpoint import SHIPPED
 
     recorded = recorded_checks()
-    assert {"cpu-expert", "cpu-macopo-k20"} <= set(recorded)
+    reproduction = {"cpu-expert", "cpu-macopo-k1", "cpu-macopo-k2", "cpu-mapg-k1", "cpu-mapg-k2"}
+    assert reproduction | {"cpu-macopo-k20"} <= set(recorded)
+    for name in reproduction:  # the k-sweep figures each reached, beside it
+        figures = json.loads((SHIPPED / name / "figures.json").read_text())["evaluation"]
+        assert figures["instances"] == 1000 and len(figures["mean_reward_and_ci95"]) == 2
     again = check_rewards(sorted(recorded))  # one compiled program for all of them
     for name, check in recorded.items():
         assert check["instances"] == CHECK_INSTANCES and check["decoding"] == "greedy"
@@ -379,3 +384,25 @@ def test_stage2_takes_a_shipped_expert_by_name():
 
     config = TrainConfig.preset("cpu", "macopo", k2_range=(20, 20))
     assert make_train(config, "cpu-expert").expert_dir == SHIPPED / "cpu-expert"
+
+
+def test_best_of_s_samples_keeps_each_instances_best_episode():
+    from jaxvrp.eval.sweep import make_evaluator
+
+    env = VRPTW(SMALL)
+    instances = fixed_instances(SMALL, 6, SEED)
+    policy = heuristic_policies(SMALL)["random"]  # samples: every key plays other episodes
+    k = jnp.full((6,), 2, jnp.int32)
+    key = jax.random.key(3)
+    best = jax.jit(make_evaluator(env, lambda _: policy, samples=3))(None, key, instances, k, k)
+    single = jax.jit(make_evaluator(env, lambda _: policy))
+    runs = [single(None, sub, instances, k, k) for sub in jax.random.split(key, 3)]
+    rewards = np.stack([r["reward"] for r in runs])  # [S, I]
+    np.testing.assert_array_equal(best["reward"], rewards.max(0))
+    assert np.any(rewards.min(0) < rewards.max(0))  # the samples differ
+    pick = rewards.argmax(0)
+    for name in ("served", "late", "expired"):  # counts of the best episode
+        np.testing.assert_array_equal(best[name], np.stack([r[name] for r in runs])[pick, range(6)])
+    np.testing.assert_array_equal(best["decisions"], sum(r["decisions"] for r in runs))
+    with pytest.raises(ValueError, match="samples must be an int >= 1"):
+        make_evaluator(env, lambda _: policy, samples=0)

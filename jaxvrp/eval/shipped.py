@@ -70,7 +70,8 @@ def ship(
 ) -> Path:
     """Copies a run (its config, run.json and latest complete checkpoint) into the
     package as `name`, records the check (and `evaluation`, the figures it reached) in
-    figures.json, and points a stage-2 run's expert at the shipped `expert_name`."""
+    figures.json, and points the expert a MACOPO run was trained against at the shipped
+    `expert_name`."""
     run_dir = Path(run_dir)
     iteration = latest_iteration(run_dir)
     if iteration is None:
@@ -82,8 +83,8 @@ def ship(
     shutil.copy2(run_dir / CONFIG_FILE, dest / CONFIG_FILE)
     shutil.copytree(run_dir / CHECKPOINTS / str(iteration), dest / CHECKPOINTS / str(iteration))
     info = json.loads((run_dir / RUN_FILE).read_text())
-    if expert_name is not None:
-        info["expert_dir_trained"] = info.get("expert_dir")
+    if expert_name is not None and info.get("expert_dir") is not None:
+        info["expert_dir_trained"] = info["expert_dir"]
         info["expert_dir"] = expert_name
     info["shipped_from"] = str(run_dir.resolve())
     (dest / RUN_FILE).write_text(json.dumps(info, indent=2))
