@@ -41,7 +41,7 @@ def summarise(rows: list[dict]) -> str:
         expert, hindsight = refs.get("FO expert"), refs.get("hindsight")
         out.append(f"### {set_name}\n")
         line = f"FO expert {cell(expert)}"
-        if hindsight:
+        if hindsight and expert and hindsight["mean"] > 0:
             line += (f"; hindsight (PyVRP) {cell(hindsight)}; expert / hindsight "
                      f"{100 * expert['mean'] / hindsight['mean']:.1f}%")  # fmt: skip
         out.append(line + ".\n")

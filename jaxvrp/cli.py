@@ -203,9 +203,15 @@ def _evaluate_parser(sub):
         "sweep.json, sweep.csv, sweep.md and the plots (Figs. 4 and 5, TV distance).",
     )
     p.add_argument("runs", nargs="+", help="run directories or shipped policy names")
-    p.add_argument("--out", type=Path, default=Path("evaluation"), help="output folder")
-    p.add_argument("--instances", type=int, default=1000, help="instances per problem size")
-    p.add_argument("--seed", type=int, default=12345, help="of the fixed instance set")
+    p.add_argument(
+        "--out", type=Path, default=Path("evaluation"), help="output folder (default: evaluation)"
+    )
+    p.add_argument(
+        "--instances", type=int, default=1000, help="instances per problem size (default: 1000)"
+    )
+    p.add_argument(
+        "--seed", type=int, default=12345, help="of the fixed instance set (default: 12345)"
+    )
     p.add_argument(
         "--sizes",
         type=int,
@@ -248,7 +254,8 @@ def _evaluate_parser(sub):
         type=Path,
         nargs="+",
         metavar="PATH",
-        help="Solomon or VRPLIB files to sweep instead of generated instances",
+        help="Solomon or VRPLIB files to sweep instead of generated instances (one set "
+        "each; --sizes and --instances do not apply)",
     )
     p.add_argument(
         "--vehicles",
@@ -267,18 +274,8 @@ def _evaluate(args) -> int:
 
     import jax
 
-    from jaxvrp.env.files import read_instance
     from jaxvrp.eval.report import markdown_table, write_sweep
-    from jaxvrp.eval.sweep import (
-        EXPERT,
-        SweepResult,
-        add_ratios,
-        default_expert,
-        k_grid,
-        k_sweep,
-        load_for,
-        sweep_instances,
-    )
+    from jaxvrp.eval.sweep import default_expert, file_sweep, k_sweep
 
     for name, value, lo in (
         ("--instances", args.instances, 1),
@@ -288,19 +285,29 @@ def _evaluate(args) -> int:
     ):
         if value < lo:
             raise ValueError(f"{name} must be >= {lo}; got {value}")
+    if args.out.exists() and not args.out.is_dir():
+        raise ValueError(f"--out {args.out} is a file, not a folder")
+    if args.speed_std != 0.0 and not args.file:
+        raise ValueError("--speed-std is for --file (generated instances draw their own speeds)")
     limits = None
     if args.hindsight is not None:
         if not all(t > 0 for t in args.hindsight):
             raise ValueError(f"--hindsight must be > 0 seconds; got {args.hindsight}")
+        if args.file and len(args.hindsight) != 1:
+            raise ValueError("--hindsight takes one value with --file")
         if len(args.hindsight) == 1:
             limits = {n: args.hindsight[0] for n in args.sizes}
-        elif len(args.hindsight) == len(args.sizes) and not args.file:
+        elif len(args.hindsight) == len(args.sizes):
             limits = dict(zip(args.sizes, args.hindsight, strict=True))
         else:
             raise ValueError(
                 f"--hindsight takes one value or one per size ({len(args.sizes)}); "
                 f"got {len(args.hindsight)}"
             )
+        try:
+            import pyvrp  # noqa: F401
+        except ImportError:
+            raise ValueError("--hindsight needs PyVRP: pip install 'jaxvrp[hindsight]'") from None
     labels = args.label or [str(r) for r in args.runs]
     if len(labels) != len(args.runs):
         raise ValueError(f"--label needs one name per run ({len(args.runs)}); got {len(labels)}")
@@ -308,42 +315,17 @@ def _evaluate(args) -> int:
     if expert is None:
         print("no FO expert found for the first run (--expert): no ratios, no TV distance")
     t0 = time.perf_counter()
-    progress = not args.no_progress
+    common = dict(
+        seed=args.seed, expert=expert, samples=args.samples, baselines=not args.no_baselines,
+        hindsight_workers=args.workers, hindsight_cache=args.out, labels=labels,
+        progress=not args.no_progress,
+    )  # fmt: skip
     if args.file:
-        rows, rewards, timings = [], {}, []
-        for path in args.file:
-            cfg, instance = read_instance(
-                path, args.vehicles or 10, args.speed_std, jax.random.key(args.seed)
-            )
-            instances = jax.tree.map(lambda x: x[None], instance)
-            hs = None
-            if limits is not None:
-                from jaxvrp.eval.hindsight import hindsight_reference
-
-                hs = hindsight_reference(cfg, instances, args.hindsight[0], progress=progress)
-            views = k_grid(
-                cfg, None if args.k2 is None else [k for k in args.k2 if k <= cfg.num_customers]
-            )
-            loaded = [load_for(r, cfg, lab) for r, lab in zip(args.runs, labels, strict=True)]
-            ref = None if expert is None else load_for(expert, cfg, EXPERT)
-            res = sweep_instances(
-                path.stem,
-                cfg,
-                instances,
-                loaded,
-                ref,
-                views=views,
-                samples=args.samples,
-                baselines=not args.no_baselines,
-                hindsight=hs,
-                seed=args.seed,
-                progress=progress,
-            )
-            rows += res.rows
-            rewards.update(res.rewards)
-            timings += res.timings
-        add_ratios(rows)
-        result = SweepResult(rows, rewards, timings)
+        result = file_sweep(
+            args.runs, args.file, args.vehicles or 10, speed_std=args.speed_std,
+            k2_values=args.k2, hindsight_time=None if limits is None else args.hindsight[0],
+            **common,
+        )  # fmt: skip
     else:
         k2_values = None
         if args.k2 is not None:
@@ -353,30 +335,20 @@ def _evaluate(args) -> int:
             from jaxvrp.train.checkpoint import read_config, run_path
 
             base = read_config(run_path(args.runs[0])).env
-            env_config = dataclasses.replace(base, num_vehicles=args.vehicles)
+            env_config = dataclasses.replace(
+                base, num_vehicles=args.vehicles, max_k1=None, max_k2=None
+            )
         result = k_sweep(
-            args.runs,
-            env_config=env_config,
-            sizes=args.sizes,
-            num_instances=args.instances,
-            seed=args.seed,
-            k2_values=k2_values,
-            expert=expert,
-            samples=args.samples,
-            baselines=not args.no_baselines,
-            hindsight_time=limits,
-            hindsight_cache=args.out,
-            hindsight_workers=args.workers,
-            labels=labels,
-            progress=progress,
-        )
+            args.runs, env_config=env_config, sizes=args.sizes, num_instances=args.instances,
+            k2_values=k2_values, hindsight_time=limits, **common,
+        )  # fmt: skip
     settings = {
         "runs": [str(r) for r in args.runs],
         "labels": labels,
         "expert": expert,
-        "instances": args.instances,
+        "instances": None if args.file else args.instances,
         "seed": args.seed,
-        "sizes": args.sizes,
+        "sizes": None if args.file else args.sizes,
         "k2": args.k2,
         "samples": args.samples,
         "baselines": not args.no_baselines,

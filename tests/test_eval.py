@@ -7,6 +7,7 @@ PO policy program is compiled once and shared by the two runs in it.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -154,9 +155,10 @@ def test_rows_hold_counts_that_add_up_and_the_ratio_to_the_expert(small_sweep):
         assert r["served"] + r["late"] + r["expired"] == pytest.approx(SMALL.num_customers)
         assert r["ratio_to_expert"] == pytest.approx(r["mean"] / expert["mean"])
     assert {r["kind"] for r in result.rows} == {"expert", "policy", "baseline"}
-    # one compiled program for both runs of the same model
+    # one compiled program for both runs of the same model (and the PO view)
     timings = {t["method"]: t for t in result.timings}
-    assert timings["expert as PO policy"]["compile_s"] < 0.1 * timings["macopo"]["compile_s"]
+    assert timings["expert as PO policy"]["program"] == timings["macopo"]["program"]
+    assert timings[EXPERT]["program"] != timings["macopo"]["program"]  # the FO view's own
 
 
 # ------------------------------------------------------------------ hindsight
@@ -167,8 +169,9 @@ def test_route_replay_scores_a_hand_made_plan(tiny_instance):
 
     t=0 v0 -> 3 (10 km, due 20): served, free at 14. t=0 v1 at the depot, its customer 4
     still hidden (reveal 30): waits until 30. t=14: 2 (due 8) has expired, so v0 skips it
-    and returns to the depot (10 km), free at 24. t=24 v0 -> 1 (5 km, ready 10, due 50):
-    served. t=30 v1 -> 4: served; nothing is left. Reward 3 - 1 (the expiry) = 2.
+    for 1 (5 km, ready 10, due 50): served at 19, free at 24. t=24 v0, route done: back
+    to the depot (5 km), then waits for the reveal at 30 and finishes. t=30 v1 -> 4:
+    served; nothing is left. Reward 3 - 1 (the expiry) = 2.
     """
     routes = routes_array([[3, 2, 1], [4]], TINY_CONFIG.num_customers)
     batch = jax.tree.map(lambda x: x[None], tiny_instance)
@@ -185,9 +188,9 @@ def test_route_replay_scores_a_hand_made_plan(tiny_instance):
     )
     assert final.status[0].tolist() == [SERVED, EXPIRED, SERVED, SERVED]
     live = traj.valid[0]
-    assert traj.action[0][live].tolist() == [3, 0, 0, 1, 4]
-    assert traj.vehicle[0][live].tolist() == [0, 1, 0, 0, 1]
-    np.testing.assert_allclose(traj.time[0][live], [0, 0, 14, 24, 30])
+    assert traj.action[0][live].tolist() == [3, 0, 1, 0, 0, 0, 4]
+    assert traj.vehicle[0][live].tolist() == [0, 1, 0, 0, 0, 0, 1]
+    np.testing.assert_allclose(traj.time[0][live], [0, 0, 14, 24, 29, 30, 30])
 
 
 def test_pyvrp_plans_keep_every_window_in_the_environment(tmp_path):
@@ -201,6 +204,12 @@ def test_pyvrp_plans_keep_every_window_in_the_environment(tmp_path):
     again = cached_hindsight_reference(cache, cfg, instances, 0.05, progress=False)
     assert again["cached"] and "cached" not in out
     np.testing.assert_array_equal(again["routes"], out["routes"])
+    np.testing.assert_array_equal(again["reward"], out["reward"])  # replayed, not stored
+    assert out["feasible"].all()
+    dearer = dataclasses.replace(cfg, penalty=2.0)  # another problem: solved again
+    assert "cached" not in cached_hindsight_reference(
+        cache, dearer, instances, 0.05, progress=False
+    )
     other = fixed_instances(cfg, 4, 4)  # other instances: solved again, not read back
     assert "cached" not in cached_hindsight_reference(cache, cfg, other, 0.05, progress=False)
     assert out["late"].sum() == 0 and out["invalid"].sum() == 0
@@ -307,9 +316,20 @@ def test_malformed_files_stop_with_the_file_and_the_problem_named(tmp_path):
     two_depots = VRPLIB.replace("DEPOT_SECTION\n1\n-1", "DEPOT_SECTION\n1\n2\n-1")
     with pytest.raises(ValueError, match=r"depots.txt: 2 depots"):
         read_instance(write("depots.txt", two_depots), 2)
+    past = SOLOMON.replace("50         90", "250         290")
+    with pytest.raises(ValueError, match=r"past.txt: customer 3 .* <= the horizon 200"):
+        read_instance(write("past.txt", past), 2)
+    late_depot = SOLOMON.replace("0           0        200", "0           5        200")
+    with pytest.raises(ValueError, match=r"depot.txt: the depot's ready time is 5"):
+        read_instance(write("depot.txt", late_depot), 2)
+    explicit = VRPLIB.replace("EUC_2D", "EXPLICIT")
+    with pytest.raises(ValueError, match=r"explicit.txt: .*EXPLICIT.*EUC_2D only"):
+        read_instance(write("explicit.txt", explicit), 2)
     good = write("good.txt", SOLOMON)
-    with pytest.raises(ValueError, match=r"EnvConfig\.num_vehicles"):
+    with pytest.raises(ValueError, match=r"good.txt: EnvConfig\.num_vehicles"):
         read_instance(good, 0)
+    with pytest.raises(ValueError, match="come from the file"):
+        read_instance(good, 2, horizon=100.0)
     with pytest.raises(ValueError, match="needs a PRNG key"):
         read_instance(good, 2, speed_std=0.2)
     with pytest.raises(ValueError, match="speed_std"):
@@ -349,13 +369,26 @@ def test_cli_evaluates_a_file_with_baselines_and_hindsight(tmp_path, capsys):
     for name in ("sweep.csv", "sweep.md", "fig4_k1_tiny.png", "fig5_k2_tiny.png", "tv_tiny.png"):
         assert (out / name).stat().st_size > 0
     hindsight = next(r for r in data["rows"] if r["method"] == "hindsight")
-    assert hindsight["late"] == 0 and hindsight["fraction_of_hindsight"] == 1.0
+    expert = next(r for r in data["rows"] if r["method"] == EXPERT)
+    assert hindsight["late"] == 0
+    assert expert["fraction_of_hindsight"] == pytest.approx(expert["mean"] / hindsight["mean"])
+    (timing,) = [t for t in data["timings"] if t["method"] == "hindsight"]
+    assert timing["solver_s_per_instance"] > 0 and timing["late"] == 0
     assert "hindsight" in capsys.readouterr().out
     # bad values stop before any compute, with the option named
     assert main(["evaluate", "cpu-expert", "--instances", "0"]) == 2
     assert "--instances must be >= 1" in capsys.readouterr().err
     assert main(["evaluate", "no-such-run", "--out", str(out)]) == 2
     assert "no-such-run" in capsys.readouterr().err
+    assert main(["evaluate", "cpu-expert", "--speed-std", "0.2", "--out", str(out)]) == 2
+    assert "--speed-std is for --file" in capsys.readouterr().err
+    assert main(["evaluate", "cpu-expert", "--out", str(path)]) == 2  # a file, not a folder
+    assert "is a file" in capsys.readouterr().err
+    twice = ["evaluate", "cpu-expert", "cpu-expert", "--label", "a", "a", "--out", str(out)]
+    assert main(twice) == 2
+    assert "labels must be distinct" in capsys.readouterr().err
+    assert main(["evaluate", "cpu-expert", "--expert", "cpu-macopo-k2", "--out", str(out)]) == 2
+    assert "not an FO expert" in capsys.readouterr().err
 
 
 def test_shipped_policies_reproduce_the_figures_recorded_beside_them():

@@ -7,14 +7,16 @@ Mapping (decisions where the formats and the spec are silent):
   km, time units minutes, one unit of distance per unit of time at the mean speed 1);
 - the horizon H is the depot's due time; a customer's window is [ready, due] on the
   arrival (as in the environment); `has_tw` marks a window narrower than [0, H];
-- service times as given; every customer is known at t = 0 (reveal 0) with the
+- the depot's window must start at 0 and every customer's lie inside [0, H]; service
+  times as given; every customer is known at t = 0 (reveal 0) with the
   configured price; demands and vehicle capacity are ignored (the problem has none), and
   so is the file's vehicle count: `num_vehicles` is the caller's;
 - travel speeds: exactly the mean speed with `speed_std` 0 (deterministic travel), else
   N(1, speed_std^2) per (vehicle, destination node), clipped below at 0.1, from `key`;
 - `grid_size` of the returned config: the largest coordinate rounded up (it scales no
   policy trained elsewhere: `jaxvrp.eval` keeps a policy's training scales).
-Anything the environment cannot represent stops with a `ValueError` naming the file.
+Anything the environment cannot represent (windows past the horizon, two depots,
+non-Euclidean VRPLIB distances, ...) stops with a `ValueError` naming the file.
 """
 
 from __future__ import annotations
@@ -91,6 +93,12 @@ def read_instance(
             raise ValueError(f"{path}: {name} holds a non-finite value")
         return x
 
+    weights = str(data.get("edge_weight_type", "EUC_2D")).upper()
+    if weights != "EUC_2D":
+        raise ValueError(
+            f"{path}: EDGE_WEIGHT_TYPE {weights}; the environment's travel times are "
+            "Euclidean distances between the coordinates (EUC_2D only)"
+        )
     xy = field("node_coord", (2,))
     tw = field("time_window", (2,))
     service = field("service_time", ())
@@ -113,28 +121,41 @@ def read_instance(
     horizon = float(tw[0, 1])
     if horizon <= 0:
         raise ValueError(f"{path}: the depot's due time (the horizon) must be > 0; got {horizon}")
+    if tw[0, 0] != 0:
+        raise ValueError(
+            f"{path}: the depot's ready time is {tw[0, 0]}; the environment starts every "
+            "vehicle at t = 0 (a depot ready time must be 0)"
+        )
     ready, due = tw[1:, 0], tw[1:, 1]
-    bad = np.flatnonzero((ready < 0) | (due < ready))
+    bad = np.flatnonzero((ready < 0) | (due < ready) | (due > horizon))
     if bad.size:
         j = int(bad[0]) + 1
         raise ValueError(
             f"{path}: customer {j} has the window [{ready[j - 1]}, {due[j - 1]}]; windows "
-            "need 0 <= ready <= due"
+            f"need 0 <= ready <= due <= the horizon {horizon} (the depot's due time)"
         )
     bad = np.flatnonzero(service[1:] < 0)
     if bad.size:
         raise ValueError(f"{path}: customer {int(bad[0]) + 1} has a negative service time")
     n = nodes - 1
     grid = max(1, math.ceil(float(np.max(np.abs(xy)))))
-    fields = {"grid_size": grid, **config_overrides}
-    config = EnvConfig(
-        num_customers=n,
-        num_vehicles=num_vehicles,
-        horizon=horizon,
-        speed_std=float(speed_std),
-        dynamic_ratio=0.0,
-        **fields,
-    )
+    fixed = {"num_customers", "num_vehicles", "horizon", "speed_std", "dynamic_ratio"}
+    if fixed & set(config_overrides) or "speed_factors" in config_overrides:
+        raise ValueError(
+            f"read_instance: {sorted((fixed | {'speed_factors'}) & set(config_overrides))} come "
+            "from the file and the arguments, not from overrides"
+        )
+    try:
+        config = EnvConfig(
+            num_customers=n,
+            num_vehicles=num_vehicles,
+            horizon=horizon,
+            speed_std=float(speed_std),
+            dynamic_ratio=0.0,
+            **{"grid_size": grid, **config_overrides},
+        )
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{path}: {e}") from None
     v = config.mean_speed
     if speed_std > 0:
         noise = np.asarray(jax.random.normal(key, (num_vehicles, n + 1)), np.float64)

@@ -23,7 +23,8 @@ free, so a replayed route keeps every window it keeps in PyVRP.
 The replay (`RoutePolicy`) sends each vehicle, whenever it acts, to the next customer of
 its route; a vehicle at the depot waits there while a customer of its remaining route is
 still hidden (PyVRP's release times make a route start after all its reveals); a vehicle
-whose route is done goes back to the depot and finishes.
+whose route is done goes back to the depot and finishes; a route customer that is
+no longer pending (impossible on a feasible plan) is skipped for the next one.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import hashlib
+import importlib.metadata
 import math
 import multiprocessing
 import os
@@ -67,9 +69,11 @@ def _pyvrp():
 
 def solve_routes(
     instance: dict[str, np.ndarray], config: EnvConfig, time_limit: float, seed: int = 0
-) -> list[list[int]]:
+) -> tuple[list[list[int]], bool]:
     """PyVRP's routes for ONE instance (NumPy arrays of the `Instance` fields): for each
-    vehicle m the customer nodes (1..N) it visits, in order."""
+    vehicle m the customer nodes (1..N) it visits, in order; and whether PyVRP's best
+    solution is feasible (no time warp; an infeasible one is still replayed, and its
+    late visits then show in the environment's score)."""
     pyvrp = _pyvrp()
     n, m_count = config.num_customers, config.num_vehicles
     xy = np.concatenate([instance["depot_xy"][None], instance["customer_xy"]], 0).astype(float)
@@ -111,7 +115,7 @@ def solve_routes(
     routes: list[list[int]] = [[] for _ in range(m_count)]
     for route in result.best.routes():
         routes[route.vehicle_type()] = [int(a.idx) + 1 for a in route.schedule() if a.is_client()]
-    return routes
+    return routes, bool(result.best.is_feasible())
 
 
 def routes_array(routes: list[list[int]], num_customers: int) -> np.ndarray:
@@ -135,19 +139,19 @@ class RoutePolicy:
         del key, timestep
         routes, position = carry
         v = state.vehicle
-        route = routes[v]
-        nxt = route[position[v]]
+        route = routes[v]  # [N+1], padded with 0 (its last entry is always 0)
         status = jnp.concatenate([jnp.full((1,), SERVED, jnp.int32), state.status])  # node order
-        remaining = (jnp.arange(route.shape[0]) >= position[v]) & (route > 0)
-        hidden_ahead = jnp.any(remaining & (status[route] == HIDDEN))
+        # A route customer that is no longer pending or hidden (it cannot happen on a
+        # feasible plan) is skipped: the vehicle takes the next one in the same decision.
+        ahead = (jnp.arange(route.shape[0]) >= position[v]) & (route > 0)
+        alive = ahead & ((status[route] == PENDING) | (status[route] == HIDDEN))
+        pos = jnp.where(jnp.any(alive), jnp.argmax(alive), route.shape[0] - 1)
+        nxt = route[pos]
         at_depot = state.vehicle_node[v] == 0
-        wait = at_depot & hidden_ahead
+        wait = at_depot & jnp.any(alive & (status[route] == HIDDEN))
         go = (nxt > 0) & (status[nxt] == PENDING) & ~wait
-        # A route customer that is no longer pending (cannot happen on a feasible plan)
-        # is skipped: the vehicle returns to the depot and takes the next one later.
-        skip = (nxt > 0) & (status[nxt] != PENDING) & (status[nxt] != HIDDEN)
         node = jnp.where(go, nxt, 0)
-        position = position.at[v].add((go | skip).astype(jnp.int32))
+        position = position.at[v].set(jnp.where(go, pos + 1, pos).astype(jnp.int32))
         return node, {}, (routes, position)
 
 
@@ -179,8 +183,8 @@ def replay(config: EnvConfig, instances: Instance, routes: np.ndarray) -> dict[s
 def _solve_one(args):
     instance, config, time_limit, seed = args
     t0 = time.perf_counter()
-    routes = solve_routes(instance, config, time_limit, seed)
-    return routes_array(routes, config.num_customers), time.perf_counter() - t0
+    routes, feasible = solve_routes(instance, config, time_limit, seed)
+    return routes_array(routes, config.num_customers), time.perf_counter() - t0, feasible
 
 
 def hindsight_reference(
@@ -195,7 +199,8 @@ def hindsight_reference(
     """The hindsight reference of every instance [I]: PyVRP with `time_limit` seconds
     per instance (in `workers` processes), replayed in the environment. Returns the
     replay's per-instance arrays (reward, served, late, expired, invalid), the routes
-    [I, M, N+1] and `seconds_per_instance` (the solver's wall time, mean)."""
+    [I, M, N+1], `feasible` [I] (PyVRP's own verdict on its best solution) and
+    `seconds_per_instance` (the solver's wall time, mean)."""
     if not (time_limit > 0):
         raise ValueError(f"time_limit must be > 0 seconds; got {time_limit!r}")
     if not (isinstance(workers, int) and workers >= 1):
@@ -229,11 +234,9 @@ def hindsight_reference(
     routes = np.stack([r[0] for r in results])
     out = replay(config, instances, routes)
     out["routes"] = routes
+    out["feasible"] = np.array([r[2] for r in results])
     out["seconds_per_instance"] = float(np.mean([r[1] for r in results]))
     return out
-
-
-RESULT_FIELDS = ("reward", "served", "late", "expired", "invalid", "routes")
 
 
 def cached_hindsight_reference(
@@ -243,21 +246,22 @@ def cached_hindsight_reference(
     time_limit: float,
     **kwargs,
 ) -> dict[str, Any]:
-    """`hindsight_reference`, kept in `path` (.npz, written atomically) and read back
-    from it when present and made for the same instances (a fingerprint of their
-    arrays) and time limit, so that a rerun or a crash after the solve loses nothing.
-    `path` None: no cache. Loading unpickles nothing (`allow_pickle=False`)."""
+    """`hindsight_reference`, its plans kept in `path` (.npz, written atomically) and
+    reused when present and made for the same instances (a fingerprint of their arrays),
+    config, time limit, solver seed and PyVRP version, so that a rerun or a crash after
+    the solve loses nothing. Reused plans are replayed again (cheap), so the scores are
+    always the current environment's. `path` None: no cache. Loading unpickles nothing
+    (`allow_pickle=False`)."""
     if path is None:
         return hindsight_reference(config, instances, time_limit, **kwargs)
     path = Path(path)
-    fingerprint = _fingerprint(instances)
+    key = _cache_key(instances, config, time_limit, kwargs.get("seed", 0))
     if path.exists():
         with np.load(path, allow_pickle=False) as data:
-            same = (
-                str(data["fingerprint"]) == fingerprint and float(data["time_limit"]) == time_limit
-            )
-            if same:
-                out = {name: data[name] for name in RESULT_FIELDS}
+            if "key" in data and str(data["key"]) == key:
+                out = replay(config, instances, data["routes"])
+                out["routes"] = data["routes"]
+                out["feasible"] = data["feasible"]
                 out["seconds_per_instance"] = float(data["seconds_per_instance"])
                 out["cached"] = True
                 return out
@@ -265,16 +269,29 @@ def cached_hindsight_reference(
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez(
-        tmp, fingerprint=np.asarray(fingerprint), time_limit=np.asarray(time_limit),
+        tmp,
+        key=np.asarray(key),
+        routes=out["routes"],
+        feasible=out["feasible"],
         seconds_per_instance=np.asarray(out["seconds_per_instance"]),
-        **{name: out[name] for name in RESULT_FIELDS},
-    )  # fmt: skip
+    )
     os.replace(tmp, path)
     return out
 
 
-def _fingerprint(instances: Instance) -> str:
+def _cache_key(instances: Instance, config: EnvConfig, time_limit: float, seed: int) -> str:
     digest = hashlib.sha256()
     for leaf in jax.tree.leaves(instances):
         digest.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    import json
+
+    settings = {
+        "config": dataclasses.asdict(config),
+        "time_limit": time_limit,
+        "seed": seed,
+        "pyvrp": importlib.metadata.version("pyvrp"),
+        "scale": SCALE,
+        "prize_scale": PRIZE_SCALE,
+    }
+    digest.update(json.dumps(settings, sort_keys=True, default=str).encode())
     return digest.hexdigest()

@@ -372,6 +372,7 @@ def sweep_instances(
                 "run_s": run_s,
                 "views_run": len(done),
                 "instances": num,
+                "program": list(programs).index(program),  # runs of one model share one
             }
         )
     bar.close()
@@ -405,15 +406,108 @@ def sweep_instances(
 
 def add_ratios(rows: list[dict[str, Any]]) -> None:
     """Adds `ratio_to_expert` and `fraction_of_hindsight` (ratios of mean rewards on the
-    same instances) to every row of a set that has an expert / hindsight row."""
+    same instances) to every row of a set that has an expert / hindsight row whose mean
+    is positive (a ratio to a reward at or below 0 would read as a share and mean
+    nothing; it is left out)."""
     for set_name in {r["set"] for r in rows}:
         of_set = [r for r in rows if r["set"] == set_name]
         refs = {r["method"]: r["mean"] for r in of_set if r["method"] in (EXPERT, HINDSIGHT)}
         for r in of_set:
-            if EXPERT in refs and refs[EXPERT] != 0:
+            if refs.get(EXPERT, 0) > 0:
                 r["ratio_to_expert"] = r["mean"] / refs[EXPERT]
-            if HINDSIGHT in refs and refs[HINDSIGHT] != 0:
+            if refs.get(HINDSIGHT, 0) > 0:
                 r["fraction_of_hindsight"] = r["mean"] / refs[HINDSIGHT]
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepSettings:
+    """What every set of a sweep shares (see `k_sweep`)."""
+
+    runs: tuple[str, ...]
+    labels: tuple[str, ...]
+    expert: str | None
+    samples: int = 1
+    baselines: bool = True
+    hindsight_workers: int = 1
+    hindsight_cache: str | os.PathLike | None = None
+    seed: int = 12345
+    progress: bool = True
+
+    @classmethod
+    def create(cls, runs, labels=None, expert=None, **kw) -> SweepSettings:
+        if not runs:
+            raise ValueError("a sweep needs at least one run")
+        labels = [str(r) for r in runs] if labels is None else list(labels)
+        if len(labels) != len(runs):
+            raise ValueError(f"{len(labels)} labels for {len(runs)} runs")
+        if len(set(labels)) != len(labels) or {EXPERT, HINDSIGHT} & set(labels):
+            raise ValueError(
+                f"run labels must be distinct and not {EXPERT!r} or {HINDSIGHT!r}; got {labels}"
+            )
+        expert = expert if expert is not None else default_expert(runs[0])
+        if expert is not None and read_config(run_path(expert)).stage != "expert":
+            raise ValueError(
+                f"{expert} is a stage {read_config(run_path(expert)).stage!r} run, not an FO expert"
+            )
+        return cls(tuple(str(r) for r in runs), tuple(labels), expert, **kw)
+
+
+def sweep_set(
+    settings: SweepSettings,
+    set_name: str,
+    config: EnvConfig,
+    instances: Instance,
+    views: Sequence[View],
+    hindsight_time: float | None,
+) -> SweepResult:
+    """One set of a sweep: the runs, the expert, the baselines and (with
+    `hindsight_time`) the hindsight reference, cached in `settings.hindsight_cache`."""
+    loaded = [
+        load_for(r, config, lab) for r, lab in zip(settings.runs, settings.labels, strict=True)
+    ]
+    ref = None if settings.expert is None else load_for(settings.expert, config, EXPERT)
+    hs, timings = None, []
+    num = int(instances.ready.shape[0])
+    if hindsight_time is not None:
+        from jaxvrp.eval.hindsight import cached_hindsight_reference
+
+        t0 = time.perf_counter()
+        cache = None
+        if settings.hindsight_cache is not None:
+            tag = set_name.replace("=", "").replace(", ", "_").replace(" ", "_").replace("/", "_")
+            cache = (
+                Path(settings.hindsight_cache)
+                / f"hindsight_{tag}_I{num}_s{settings.seed}_t{hindsight_time}.npz"
+            )
+        hs = cached_hindsight_reference(
+            cache, config, instances, hindsight_time, workers=settings.hindsight_workers,
+            progress=settings.progress,
+        )  # fmt: skip
+        timings.append(
+            {"set": set_name, "method": HINDSIGHT, "compile_s": 0.0,
+             "run_s": time.perf_counter() - t0, "views_run": 1, "instances": num,
+             "solver_s_per_instance": hs["seconds_per_instance"],
+             "time_limit_s": hindsight_time, "cached": bool(hs.get("cached", False)),
+             "workers": settings.hindsight_workers,
+             "invalid_actions": int(np.sum(hs["invalid"])), "late": int(np.sum(hs["late"])),
+             "infeasible_plans": int(np.sum(~np.asarray(hs["feasible"])))}
+        )  # fmt: skip
+    result = sweep_instances(
+        set_name, config, instances, loaded, ref, views=views, samples=settings.samples,
+        baselines=settings.baselines, hindsight=hs, seed=settings.seed,
+        progress=settings.progress,
+    )  # fmt: skip
+    return SweepResult(result.rows, result.rewards, timings + result.timings)
+
+
+def _merge(results: list[SweepResult]) -> SweepResult:
+    out = SweepResult([], {}, [])
+    for r in results:
+        out.rows += r.rows
+        out.rewards.update(r.rewards)
+        out.timings += r.timings
+    add_ratios(out.rows)
+    return out
 
 
 def k_sweep(
@@ -437,72 +531,72 @@ def k_sweep(
     names): for each problem size N in `sizes`, `num_instances` instances of the
     generator (the first run's training distribution, or `env_config`'s, with N
     customers) drawn from `seed`, every view of `k_grid` (`k2_values[N]` if given), the
-    FO `expert` (default: `default_expert` of the first run), the heuristics, and with
-    `hindsight_time` the PyVRP reference (seconds per instance, or {N: seconds}), kept
-    in (and reused from) `hindsight_cache`, a folder, when given. Sets are named
-    "N=50, M=10"."""
-    if not runs:
-        raise ValueError("k_sweep needs at least one run")
-    labels = list(labels) if labels is not None else [str(r) for r in runs]
-    if len(labels) != len(runs):
-        raise ValueError(f"{len(labels)} labels for {len(runs)} runs")
+    FO `expert` (default: `default_expert` of the first run; it must be a stage-1 run),
+    the heuristics, and with `hindsight_time` the PyVRP reference (seconds per
+    instance, or {N: seconds}), kept in (and reused from) `hindsight_cache`, a folder,
+    when given. Sets are named "N=50, M=10"."""
+    settings = SweepSettings.create(
+        runs, labels, expert, samples=samples, baselines=baselines,
+        hindsight_workers=hindsight_workers, hindsight_cache=hindsight_cache, seed=seed,
+        progress=progress,
+    )  # fmt: skip
     base = env_config if env_config is not None else read_config(run_path(runs[0])).env
-    expert = expert if expert is not None else default_expert(runs[0])
-    rows, rewards, timings = [], {}, []
+    results = []
     for size in sizes:
         if not (isinstance(size, int) and size >= 1):
             raise ValueError(f"sizes must be ints >= 1 (customers per instance); got {size!r}")
         cfg = dataclasses.replace(base, num_customers=size, max_k1=None, max_k2=None)
-        set_name = f"N={size}, M={cfg.num_vehicles}"
-        instances = fixed_instances(cfg, num_instances, seed)
-        views = k_grid(cfg, None if k2_values is None else k2_values.get(size))
-        loaded = [load_for(r, cfg, label) for r, label in zip(runs, labels, strict=True)]
-        ref = None if expert is None else load_for(expert, cfg, EXPERT)
-        hs = None
+        ks = None if k2_values is None else k2_values.get(size)
+        if ks is not None and not ks:
+            raise ValueError(f"no k2 value of the grid is within 1..{size} (N = {size})")
         limit = hindsight_time.get(size) if isinstance(hindsight_time, dict) else hindsight_time
-        if limit is not None:
-            from jaxvrp.eval.hindsight import cached_hindsight_reference
+        results.append(
+            sweep_set(settings, f"N={size}, M={cfg.num_vehicles}", cfg,
+                      fixed_instances(cfg, num_instances, seed), k_grid(cfg, ks), limit)
+        )  # fmt: skip
+    return _merge(results)
 
-            t0 = time.perf_counter()
-            cache = None
-            if hindsight_cache is not None:
-                name = (
-                    f"hindsight_N{size}_M{cfg.num_vehicles}_I{num_instances}_s{seed}_t{limit}.npz"
-                )
-                cache = Path(hindsight_cache) / name
-            hs = cached_hindsight_reference(
-                cache, cfg, instances, limit, workers=hindsight_workers, progress=progress
-            )
-            timings.append(
-                {
-                    "set": set_name,
-                    "method": HINDSIGHT,
-                    "compile_s": 0.0,
-                    "run_s": time.perf_counter() - t0,
-                    "views_run": 1,
-                    "instances": num_instances,
-                    "solver_s_per_instance": hs["seconds_per_instance"],
-                    "time_limit_s": limit,
-                    "cached": bool(hs.get("cached", False)),
-                    "workers": hindsight_workers,
-                    "invalid_actions": int(np.sum(hs["invalid"])),
-                    "late": int(np.sum(hs["late"])),
-                }
-            )
-        result = sweep_instances(
-            set_name,
-            cfg,
-            instances,
-            loaded,
-            ref,
-            views=views,
-            samples=samples,
-            baselines=baselines,
-            hindsight=hs,
-            seed=seed,
-            progress=progress,
+
+def file_sweep(
+    runs: Sequence[str],
+    paths: Sequence[str | os.PathLike],
+    num_vehicles: int,
+    *,
+    speed_std: float = 0.0,
+    seed: int = 12345,
+    k2_values: Sequence[int] | None = None,
+    expert: str | None = None,
+    samples: int = 1,
+    baselines: bool = True,
+    hindsight_time: float | None = None,
+    hindsight_workers: int = 1,
+    hindsight_cache: str | os.PathLike | None = None,
+    labels: Sequence[str] | None = None,
+    progress: bool = True,
+) -> SweepResult:
+    """The sweep on instance files (`jaxvrp.read_instance`: Solomon or VRPLIB), one set
+    per file named by its stem, each a single instance with `num_vehicles` vehicles
+    (speeds drawn from `seed` when `speed_std` > 0); `k2_values` above a file's N are
+    left out for it. Otherwise as `k_sweep`."""
+    from jaxvrp.env.files import read_instance
+
+    settings = SweepSettings.create(
+        runs, labels, expert, samples=samples, baselines=baselines,
+        hindsight_workers=hindsight_workers, hindsight_cache=hindsight_cache, seed=seed,
+        progress=progress,
+    )  # fmt: skip
+    names = [Path(p).stem for p in paths]
+    if len(set(names)) != len(names):
+        raise ValueError(
+            f"files must have distinct names (their sets are named by them); got {names}"
         )
-        rows += result.rows
-        rewards.update(result.rewards)
-        timings += result.timings
-    return SweepResult(rows, rewards, timings)
+    results = []
+    for path, name in zip(paths, names, strict=True):
+        cfg, instance = read_instance(path, num_vehicles, speed_std, jax.random.key(seed))
+        n = cfg.num_customers
+        ks = None if k2_values is None else [k for k in k2_values if k <= n]
+        if ks is not None and not ks:
+            raise ValueError(f"{path}: no k2 value of the grid is within 1..{n} (N = {n})")
+        instances = jax.tree.map(lambda x: x[None], instance)
+        results.append(sweep_set(settings, name, cfg, instances, k_grid(cfg, ks), hindsight_time))
+    return _merge(results)
