@@ -10,7 +10,8 @@
 # Needs `pip install -e ".[hindsight]"`. On a 2-core CPU: 10 to 13 minutes per MACOPO
 # run and 6 per MAPG run (two host devices), then per sweep (M = 10, M = 5) about 15
 # minutes of hindsight solves (two processes) and 10 of policy evaluation. The FO expert is the shipped one (stage 1, cpu
-# preset, 3,000 iterations with a cosine schedule, seed 0: 27 minutes); to train it again:
+# preset, 3,000 iterations with a cosine schedule, seed 0: 34 minutes beside another run); to
+# train it again:
 #   jaxvrp train --stage expert --preset cpu --lr-schedule cosine --seed 0 --out RUNS/cpu-expert
 # Every command continues where it stopped when run again (--resume; cached hindsight).
 set -euo pipefail
