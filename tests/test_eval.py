@@ -180,11 +180,11 @@ def test_route_replay_scores_a_hand_made_plan(tiny_instance):
     assert (out["served"][0], out["late"][0], out["expired"][0]) == (3, 0, 1)
     assert out["invalid"][0] == 0
     env = VRPTW(TINY_CONFIG)
-    policy = RoutePolicy()
+    policy = RoutePolicy(jnp.asarray(routes[None]))
     state, timestep = env.init(tiny_instance, 1, 4)
     states, timesteps = jax.tree.map(lambda x: x[None], (state, timestep))
     final, _, traj = rollout(
-        env, policy, jax.random.key(0), states, timesteps, policy.init_carry(routes[None])
+        env, policy, jax.random.key(0), states, timesteps, policy.init_carry(states)
     )
     assert final.status[0].tolist() == [SERVED, EXPIRED, SERVED, SERVED]
     live = traj.valid[0]
@@ -296,6 +296,24 @@ def test_read_instance_maps_a_file_onto_the_environment(tmp_path, text):
     assert speed.shape == (4, 4) and np.all(speed >= 0.1) and speed.std() > 0.05
 
 
+# (file name, text, the error it must raise): each a file the environment cannot take.
+MALFORMED = [
+    ("neither.txt", "hello\n", r"neither.txt: neither a Solomon file"),
+    ("short.txt", SOLOMON.replace("10        5          50         90        10", ""),
+     r"short.txt: cannot be read as a solomon file"),
+    ("window.txt", SOLOMON.replace("20         40", "40         20"),
+     r"window.txt: customer 1 has the window \[40.0, 20.0\]"),
+    ("depots.txt", VRPLIB.replace("DEPOT_SECTION\n1\n-1", "DEPOT_SECTION\n1\n2\n-1"),
+     r"depots.txt: 2 depots"),
+    ("past.txt", SOLOMON.replace("50         90", "250         290"),
+     r"past.txt: customer 3 .* <= the horizon 200"),
+    ("depot.txt", SOLOMON.replace("0           0        200", "0           5        200"),
+     r"depot.txt: the depot's ready time is 5"),
+    ("explicit.txt", VRPLIB.replace("EUC_2D", "EXPLICIT"),
+     r"explicit.txt: .*EXPLICIT.*EUC_2D only"),
+]  # fmt: skip
+
+
 def test_malformed_files_stop_with_the_file_and_the_problem_named(tmp_path):
     def write(name, text):
         p = tmp_path / name
@@ -304,27 +322,9 @@ def test_malformed_files_stop_with_the_file_and_the_problem_named(tmp_path):
 
     with pytest.raises(ValueError, match="no such file"):
         read_instance(tmp_path / "missing.txt", 2)
-    with pytest.raises(ValueError, match=r"neither.txt: neither a Solomon file"):
-        read_instance(write("neither.txt", "hello\n"), 2)
-    short_row = SOLOMON.replace("    3       30       10        5          50         90        10",
-                                "    3       30       10")  # fmt: skip
-    with pytest.raises(ValueError, match=r"short.txt: cannot be read as a solomon file"):
-        read_instance(write("short.txt", short_row), 2)
-    reversed_window = SOLOMON.replace("20         40", "40         20")
-    with pytest.raises(ValueError, match=r"window.txt: customer 1 has the window \[40.0, 20.0\]"):
-        read_instance(write("window.txt", reversed_window), 2)
-    two_depots = VRPLIB.replace("DEPOT_SECTION\n1\n-1", "DEPOT_SECTION\n1\n2\n-1")
-    with pytest.raises(ValueError, match=r"depots.txt: 2 depots"):
-        read_instance(write("depots.txt", two_depots), 2)
-    past = SOLOMON.replace("50         90", "250         290")
-    with pytest.raises(ValueError, match=r"past.txt: customer 3 .* <= the horizon 200"):
-        read_instance(write("past.txt", past), 2)
-    late_depot = SOLOMON.replace("0           0        200", "0           5        200")
-    with pytest.raises(ValueError, match=r"depot.txt: the depot's ready time is 5"):
-        read_instance(write("depot.txt", late_depot), 2)
-    explicit = VRPLIB.replace("EUC_2D", "EXPLICIT")
-    with pytest.raises(ValueError, match=r"explicit.txt: .*EXPLICIT.*EUC_2D only"):
-        read_instance(write("explicit.txt", explicit), 2)
+    for name, text, error in MALFORMED:
+        with pytest.raises(ValueError, match=error):
+            read_instance(write(name, text), 2)
     good = write("good.txt", SOLOMON)
     with pytest.raises(ValueError, match=r"good.txt: EnvConfig\.num_vehicles"):
         read_instance(good, 0)

@@ -8,6 +8,7 @@ from typing import Any, NamedTuple, Protocol
 import jax
 import jax.numpy as jnp
 
+from jaxvrp.env.constants import EXPIRED, LATE, SERVED
 from jaxvrp.env.dynamics import VRPTW
 from jaxvrp.env.types import Observation, State, TimeStep
 
@@ -136,6 +137,21 @@ def rollout(
     # scan stacks time first: [T, B, ...] -> [B, T, ...]
     trajectory = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), trajectory)
     return state, timestep, trajectory
+
+
+def episode_outcomes(final: State, trajectory: Trajectory) -> dict[str, jax.Array]:
+    """Per-episode outcomes [B] of a rollout (its final state and trajectory): total
+    reward, served / late / expired customers, live decisions and invalid actions (int32
+    counts)."""
+    status = final.status
+    return {
+        "reward": final.total_reward,
+        "served": jnp.sum(status == SERVED, axis=-1),
+        "late": jnp.sum(status == LATE, axis=-1),
+        "expired": jnp.sum(status == EXPIRED, axis=-1),
+        "decisions": jnp.sum(trajectory.valid, axis=-1),
+        "invalid": jnp.sum(trajectory.invalid_action & trajectory.valid, axis=-1),
+    }
 
 
 def batch_reset(env: VRPTW, key: jax.Array, batch_size: int, k1, k2) -> tuple[State, TimeStep]:

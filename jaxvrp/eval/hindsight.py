@@ -46,9 +46,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from jaxvrp.env.config import EnvConfig
-from jaxvrp.env.constants import EXPIRED, HIDDEN, LATE, PENDING, SERVED
+from jaxvrp.env.constants import HIDDEN, PENDING, SERVED
 from jaxvrp.env.dynamics import VRPTW
-from jaxvrp.env.rollout import rollout
 from jaxvrp.env.types import Instance
 
 SCALE = 100  # PyVRP time units per minute
@@ -128,12 +127,16 @@ def routes_array(routes: list[list[int]], num_customers: int) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class RoutePolicy:
-    """A rollout policy that follows fixed routes. Carry: (`routes` [M, N+1], the
-    position of each vehicle in its route [M]); start with `init_carry(routes)` for a
-    batch of routes [B, M, N+1]. Reads the full state (the plan is made in hindsight)."""
+    """A rollout policy that follows fixed `routes` [B, M, N+1] (one plan per episode of
+    the batch). Carry: (an episode's routes [M, N+1], the position of each vehicle in
+    its route [M]), from `init_carry(states)`. Reads the full state (the plan is made in
+    hindsight)."""
 
-    def init_carry(self, routes: jax.Array):
-        return routes, jnp.zeros(routes.shape[:2], jnp.int32)
+    routes: jax.Array  # [B, M, N+1] int32, each route padded with 0
+
+    def init_carry(self, states):
+        del states
+        return self.routes, jnp.zeros(self.routes.shape[:2], jnp.int32)
 
     def __call__(self, key, state, timestep, carry):
         del key, timestep
@@ -159,25 +162,17 @@ def replay(config: EnvConfig, instances: Instance, routes: np.ndarray) -> dict[s
     """Scores routes [I, M, N+1] on `instances` [I] in the environment (full view):
     per-instance reward, served, late, expired, and invalid (actions outside the mask,
     0 on a valid plan)."""
+    from jaxvrp.eval.sweep import make_evaluator
+
     env = VRPTW(dataclasses.replace(config, max_k1=None, max_k2=None))
-    policy = RoutePolicy()
-    m, n = config.num_vehicles, config.num_customers
-
-    @jax.jit
-    def run(instances, routes):
-        states, timesteps = jax.vmap(env.init, in_axes=(0, None, None))(instances, m - 1, n)
-        final, _, traj = rollout(
-            env, policy, jax.random.key(0), states, timesteps, policy.init_carry(routes)
-        )
-        return {
-            "reward": final.total_reward,
-            "served": jnp.sum(final.status == SERVED, -1),
-            "late": jnp.sum(final.status == LATE, -1),
-            "expired": jnp.sum(final.status == EXPIRED, -1),
-            "invalid": jnp.sum(traj.invalid_action & traj.valid, -1),
-        }
-
-    return jax.tree.map(np.asarray, run(instances, jnp.asarray(routes)))
+    num = int(instances.ready.shape[0])
+    k1 = jnp.full((num,), config.num_vehicles - 1, jnp.int32)
+    k2 = jnp.full((num,), config.num_customers, jnp.int32)
+    run = jax.jit(make_evaluator(env, RoutePolicy))
+    out = run(jnp.asarray(routes, jnp.int32), jax.random.key(0), instances, k1, k2)
+    return {
+        name: np.asarray(out[name]) for name in ("reward", "served", "late", "expired", "invalid")
+    }
 
 
 def _solve_one(args):

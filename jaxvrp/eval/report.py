@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxvrp.eval.sweep import EXPERT, HINDSIGHT, SweepResult
+from jaxvrp.eval.sweep import EXPERT, HINDSIGHT, SweepResult, set_tag
 
 COLUMNS = (
     "set", "N", "M", "method", "kind", "axis", "k1", "k2", "mean", "ci95", "served", "late",
@@ -86,7 +86,7 @@ def plot_sweep(rows: list[dict[str, Any]], out_dir: str | os.PathLike) -> list[P
     paths = []
     for set_name in dict.fromkeys(r["set"] for r in rows):
         of_set = [r for r in rows if r["set"] == set_name]
-        tag = set_name.replace("=", "").replace(", ", "_").replace(" ", "_").replace("/", "_")
+        tag = set_tag(set_name)
         refs = [r for r in of_set if r["method"] in (EXPERT, HINDSIGHT)]
         methods = list(dict.fromkeys(r["method"] for r in of_set if r["axis"] != "full"))
         for axis, figure in (("k1", "fig4"), ("k2", "fig5")):

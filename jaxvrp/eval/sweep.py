@@ -46,10 +46,9 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from jaxvrp.env.config import EnvConfig
-from jaxvrp.env.constants import EXPIRED, LATE, SERVED
 from jaxvrp.env.dynamics import VRPTW
 from jaxvrp.env.heuristics import heuristic_policies
-from jaxvrp.env.rollout import rollout
+from jaxvrp.env.rollout import episode_outcomes, rollout
 from jaxvrp.env.types import Instance, State
 from jaxvrp.eval.stats import mean_ci
 from jaxvrp.policy.model import ModelPolicy, PolicyModel, slot_nodes
@@ -146,9 +145,10 @@ def make_evaluator(env: VRPTW, build: Callable[[Any], Any], samples: int = 1) ->
     episodes on `instances`, with per-instance views, of the rollout policy
     `build(params)` (an object with `__call__` and, if it has a per-episode cache,
     `init_carry`). Parameters are an argument, so runs of one model share a compiled
-    program. Keys: reward, served, late, expired, decisions (live decisions), and
-    tv_sum, tv_max where the policy records `tv`. With `samples` S > 1 the best of S
-    episodes per instance (the policy must sample), decisions and TV over all S."""
+    program. Keys: those of `episode_outcomes` (reward, served, late, expired,
+    decisions, invalid), and tv_sum, tv_max where the policy records `tv`. With
+    `samples` S > 1 the best of S episodes per instance (the policy must sample),
+    decisions and TV over all S."""
     if not (isinstance(samples, int) and samples >= 1):
         raise ValueError(f"samples must be an int >= 1; got {samples!r}")
 
@@ -157,13 +157,7 @@ def make_evaluator(env: VRPTW, build: Callable[[Any], Any], samples: int = 1) ->
         states, timesteps = jax.vmap(env.init)(instances, k1, k2)
         carry = policy.init_carry(states) if hasattr(policy, "init_carry") else None
         final, _, traj = rollout(env, policy, key, states, timesteps, carry)
-        out = {
-            "reward": final.total_reward,
-            "served": jnp.sum(final.status == SERVED, axis=-1),
-            "late": jnp.sum(final.status == LATE, axis=-1),
-            "expired": jnp.sum(final.status == EXPIRED, axis=-1),
-            "decisions": jnp.sum(traj.valid, axis=-1),
-        }
+        out = episode_outcomes(final, traj)
         if isinstance(traj.info, dict) and "tv" in traj.info:
             tv = jnp.where(traj.valid, traj.info["tv"], 0.0)
             out["tv_sum"], out["tv_max"] = tv.sum(-1), tv.max(-1)
@@ -404,6 +398,11 @@ def sweep_instances(
     return SweepResult(rows, rewards, timings)
 
 
+def set_tag(set_name: str) -> str:
+    """A set's name as a file-name part ("N=50, M=10" -> "N50_M10")."""
+    return set_name.replace("=", "").replace(", ", "_").replace(" ", "_").replace("/", "_")
+
+
 def add_ratios(rows: list[dict[str, Any]]) -> None:
     """Adds `ratio_to_expert` and `fraction_of_hindsight` (ratios of mean rewards on the
     same instances) to every row of a set that has an expert / hindsight row whose mean
@@ -474,11 +473,8 @@ def sweep_set(
         t0 = time.perf_counter()
         cache = None
         if settings.hindsight_cache is not None:
-            tag = set_name.replace("=", "").replace(", ", "_").replace(" ", "_").replace("/", "_")
-            cache = (
-                Path(settings.hindsight_cache)
-                / f"hindsight_{tag}_I{num}_s{settings.seed}_t{hindsight_time}.npz"
-            )
+            name = f"hindsight_{set_tag(set_name)}_I{num}_s{settings.seed}_t{hindsight_time}.npz"
+            cache = Path(settings.hindsight_cache) / name
         hs = cached_hindsight_reference(
             cache, config, instances, hindsight_time, workers=settings.hindsight_workers,
             progress=settings.progress,

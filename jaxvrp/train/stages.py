@@ -25,9 +25,8 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from jaxvrp.env.constants import EXPIRED, LATE, SERVED
 from jaxvrp.env.dynamics import VRPTW
-from jaxvrp.env.rollout import rollout
+from jaxvrp.env.rollout import episode_outcomes, rollout
 from jaxvrp.policy.model import ModelPolicy, PolicyModel
 from jaxvrp.train import losses
 from jaxvrp.train.config import TrainConfig
@@ -294,17 +293,15 @@ def check_device_count(wanted: int) -> None:
 def episode_metrics(final, traj) -> dict[str, jax.Array]:
     """Batch means of the episode outcomes: total reward, served / late / expired
     customers, live decisions (and the longest episode's), invalid actions."""
-    status = final.status
-    count = lambda code: jnp.mean(jnp.sum(status == code, axis=-1).astype(jnp.float32))  # noqa: E731
+    out = episode_outcomes(final, traj)
+    mean = lambda x: jnp.mean(x.astype(jnp.float32))  # noqa: E731
     return {
-        "reward": jnp.mean(final.total_reward),
-        "served": count(SERVED),
-        "late": count(LATE),
-        "expired": count(EXPIRED),
-        "decisions": jnp.mean(jnp.sum(traj.valid, axis=-1).astype(jnp.float32)),
+        "reward": jnp.mean(out["reward"]),
+        "served": mean(out["served"]),
+        "late": mean(out["late"]),
+        "expired": mean(out["expired"]),
+        "decisions": mean(out["decisions"]),
         # the rollout's scan does work up to the batch's longest episode
-        "max_decisions": jnp.max(jnp.sum(traj.valid, axis=-1)).astype(jnp.float32),
-        "invalid_actions": jnp.mean(
-            jnp.sum(traj.invalid_action & traj.valid, -1).astype(jnp.float32)
-        ),
+        "max_decisions": jnp.max(out["decisions"]).astype(jnp.float32),
+        "invalid_actions": mean(out["invalid"]),
     }
