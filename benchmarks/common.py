@@ -20,6 +20,11 @@ SETUPS = {
     },
     "2-threads": {"taskset": None, "XLA_FLAGS": ""},
     "2-devices": {"taskset": None, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"},
+    # Two devices, each running its part on one thread (no intra-op thread pool).
+    "2-devices-1-thread": {
+        "taskset": None,
+        "XLA_FLAGS": "--xla_force_host_platform_device_count=2 --xla_cpu_multi_thread_eigen=false",
+    },
 }
 
 

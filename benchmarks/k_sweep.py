@@ -35,10 +35,20 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=12345)
     p.add_argument("--hindsight-time", type=float, default=0.2, help="s per instance; 0 = skip")
     p.add_argument("--hindsight-instances", type=int, default=50)
+    p.add_argument(
+        "--num-devices",
+        type=int,
+        default=1,
+        help="devices the instances are split over (on CPU the host is split into this many)",
+    )
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args()
 
     import jax
+
+    from jaxvrp.parallel import split_cpu_devices
+
+    split_cpu_devices(args.num_devices)
 
     from jaxvrp.eval.sweep import default_expert, fixed_instances, k_sweep
     from jaxvrp.train.checkpoint import read_config, run_path
@@ -48,7 +58,7 @@ def main() -> None:
     t0 = time.perf_counter()
     result = k_sweep(
         [args.run], sizes=args.sizes, num_instances=args.instances, seed=args.seed,
-        expert=expert, progress=True,
+        expert=expert, progress=True, num_devices=args.num_devices,
     )  # fmt: skip
     sweep_s = time.perf_counter() - t0
     hindsight = []
@@ -90,7 +100,8 @@ def main() -> None:
         f"# k-sweep timing: {args.run} (expert {expert})",
         "",
         f"{facts['cpu']}, {facts['cpu_count']} cores, {facts['backend']} "
-        f"({len(facts['devices'])} device, XLA's default threads); jax {facts['jax']}. "
+        f"({len(facts['devices'])} device(s), the instances split over {args.num_devices}; "
+        f"XLA_FLAGS {facts['xla_flags'] or 'none'}); jax {facts['jax']}. "
         f"Matmul peak in this run: {peak_before:.1f} / {peak_after:.1f} GFLOP/s (before / "
         "after).",
         "",
@@ -115,6 +126,7 @@ def main() -> None:
         "policy_and_expert_s": policy_total, "by_set": by_set, "timings": result.timings,
         "hindsight": hindsight, "matmul_gflops": [peak_before, peak_after],
         "devices": jax.local_device_count(),
+        "num_devices": args.num_devices,
     }  # fmt: skip
     path = write_results("k_sweep", payload, text, args.out)
     print(text)

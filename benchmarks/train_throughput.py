@@ -85,10 +85,8 @@ def measure(model_name: str, stage: str, args, trained) -> dict:
 
     from jaxvrp.train.stages import Stage
 
-    # "2-devices": the batch split over the host's devices (TrainConfig.num_devices).
-    devices = 2 if args.worker == "2-devices" else 1
-    if jax.device_count() < devices:
-        raise RuntimeError(f"setup {args.worker} has {jax.device_count()} device(s)")
+    # The batch split over every device of the setup (TrainConfig.num_devices).
+    devices = jax.device_count()
     config = stage_config(model_name, stage, args.batch, devices)
     expert_stage = Stage.create(stage_config(model_name, "expert", args.batch))
     stage_obj = Stage.create(config, expert_stage.model)
@@ -100,11 +98,18 @@ def measure(model_name: str, stage: str, args, trained) -> dict:
             init_params if init_params is not None else expert_stage.init(jax.random.key(1)).params
         )
     state, expert_params = stage_obj.replicate((state, expert_params))
-    chunk = jax.jit(stage_obj.run_chunk, static_argnums=2)
+    chunk = stage_obj.jit_chunk(donate=True)  # what `Trainer.run` calls
     t0 = time.perf_counter()
     compiled = chunk.lower(state, expert_params, args.chunk).compile()
     compile_s = time.perf_counter() - t0
-    first, best, (state, metrics) = timed(compiled, state, expert_params, repeats=args.repeats)
+    carried = [state]  # the state is donated: each call continues from the last
+
+    def call():
+        carried[0], metrics = compiled(carried[0], expert_params)
+        return metrics
+
+    first, best, metrics = timed(call, repeats=args.repeats)
+    state = carried[0]
     live = float(metrics["decisions"].mean())
     scanned = float(metrics["max_decisions"].mean())
     per_iter = best / args.chunk
@@ -188,12 +193,15 @@ def render(res: dict, anchor: dict | None) -> str:
     peaks = ", ".join(f"{k} {v['peak_gflops']:.1f}" for k, v in res["by_setup"].items())
     text = (
         f"CPU: {m['cpu']} ({m['cpu_count']} cores), jax {m['jax']} on {m['backend']}. "
-        f"N={N}, M={M}, batch {res['rows'][0]['batch'] if res['rows'] else '-'}. Setups, "
-        "each its own process: `2-threads` = one XLA device using both cores (XLA's "
-        "default threads); `2-devices` = XLA_FLAGS=--xla_force_host_platform_device_count=2"
-        " and the batch split over both devices (`TrainConfig.num_devices = 2`, data "
-        f"parallel under shard_map). Matmul peak (GFLOP/s, one device) in this run: {peaks}."
-        "\n\n" + markdown_table(headers, rows)
+        f"N={N}, M={M}, batch {res['rows'][0]['batch'] if res['rows'] else '-'} (the "
+        "global batch in every setup). Setups, each its own process: `1-core` = one XLA "
+        "device pinned to one core, one thread; `2-threads` = one device using both cores "
+        "(XLA's default threads); `2-devices` = XLA_FLAGS=--xla_force_host_platform_device"
+        "_count=2, the batch split over both devices (`TrainConfig.num_devices = 2`, "
+        "`jax.sharding`, GSPMD), XLA's default threads; `2-devices-1-thread` = the same "
+        "with --xla_cpu_multi_thread_eigen=false (each device runs its part on its own "
+        f"thread). Matmul peak (GFLOP/s, one device) in this run: {peaks}."
+        "\n\n" + markdown_table(headers, rows) + "\n\n" + scaling_table(res["rows"])
     )
     if anchor:
         text += (
@@ -204,6 +212,27 @@ def render(res: dict, anchor: dict | None) -> str:
             f"{anchor['step_s_median']:.2f} s; {anchor.get('episode_steps')} decoding steps)."
         )
     return text
+
+
+def scaling_table(rows: list[dict]) -> str:
+    """Instances/s of each stage by setup, as multiples of the one-device setups."""
+    setups = list(dict.fromkeys(r["setup"] for r in rows))
+    by = {(r["model"], r["stage"], r["setup"]): r["instances_per_s"] for r in rows}
+    headers = ["model", "stage", *[f"{s} inst/s" for s in setups]]
+    refs = [s for s in ("1-core", "2-threads") if s in setups]
+    multi = [s for s in setups if s.startswith("2-devices")]
+    headers += [f"{s} / {ref}" for s in multi for ref in refs]
+    out = []
+    for model, stage in dict.fromkeys((r["model"], r["stage"]) for r in rows):
+        line = [model, stage, *[by.get((model, stage, s), float("nan")) for s in setups]]
+        line += [
+            f"{by[(model, stage, s)] / by[(model, stage, ref)]:.2f}x"
+            for s in multi
+            for ref in refs
+            if (model, stage, s) in by and (model, stage, ref) in by
+        ]
+        out.append(line)
+    return "Scaling (same run, same global batch):\n\n" + markdown_table(headers, out)
 
 
 def main() -> None:
@@ -217,8 +246,8 @@ def main() -> None:
     p.add_argument(
         "--setups",
         nargs="+",
-        default=["2-threads", "2-devices"],
-        choices=["2-threads", "2-devices"],
+        default=["1-core", "2-threads", "2-devices", "2-devices-1-thread"],
+        choices=["1-core", "2-threads", "2-devices", "2-devices-1-thread"],
         help="core setups, each in its own process (see the table's header)",
     )
     p.add_argument("--trained", type=Path, help="cpu-preset expert run directory")

@@ -16,6 +16,8 @@ import types
 import typing
 from pathlib import Path
 
+from jaxvrp.parallel import split_cpu_devices
+
 # Options handled by name rather than generated from the config fields.
 _SPECIAL = {"stage", "env", "model", "k1_range", "k2_range", "iterations", "seed"}
 
@@ -65,13 +67,14 @@ def _parser_for(hint):
 
 def _choices() -> dict[tuple[str, str], tuple[str, ...]]:
     """The allowed values of the string fields that have a fixed set of them."""
-    from jaxvrp.policy.config import VARIANTS
+    from jaxvrp.policy.config import MATMUL_DTYPES, VARIANTS
     from jaxvrp.train.config import DIVERGENCES, LR_SCHEDULES
 
     return {
         ("TrainConfig", "divergence"): DIVERGENCES,
         ("TrainConfig", "lr_schedule"): LR_SCHEDULES,
         ("ModelConfig", "variant"): (*VARIANTS, "auto"),
+        ("ModelConfig", "matmul_dtype"): MATMUL_DTYPES,
     }
 
 
@@ -125,6 +128,24 @@ def _train_parser(sub):
     p.add_argument("--seed", type=int)
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--per-device-batch",
+        type=int,
+        metavar="B",
+        help="episodes per device and iteration: sets --batch-size to B x --num-devices",
+    )
+    group = p.add_argument_group(
+        "multi-process runs (jax.distributed; one process per host, or per GPU)"
+    )
+    group.add_argument(
+        "--distributed",
+        action="store_true",
+        help="join a multi-process run whose coordinator jax detects from the cluster "
+        "(SLURM, Open MPI, ...); --num-devices defaults to every device of all processes",
+    )
+    group.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address")
+    group.add_argument("--num-processes", type=int, metavar="P", help="processes of the run")
+    group.add_argument("--process-id", type=int, metavar="I", help="this process, 0..P-1")
     presets = {name: TrainConfig.preset(name) for name in PRESETS}
     fields = {
         "train": _add_fields(p, TrainConfig, "", presets, skip=_SPECIAL),
@@ -169,26 +190,67 @@ def config_from_args(args):
     for name in ("k1_range", "k2_range"):
         if getattr(args, name) is not None:
             overrides[name] = tuple(getattr(args, name))
+    per_device = getattr(args, "per_device_batch", None)
+    if per_device is not None:
+        if "batch_size" in overrides:
+            raise ValueError("give --batch-size (global) or --per-device-batch, not both")
+        if per_device < 1:
+            raise ValueError(f"--per-device-batch must be >= 1; got {per_device}")
+        devices = overrides.get("num_devices", base.num_devices)
+        overrides["batch_size"] = per_device * devices
     return dataclasses.replace(base, **overrides)
 
 
+def _start_processes(args) -> bool:
+    """`jax.distributed.initialize` for `--distributed` / `--coordinator ...`; whether
+    this is a multi-process run."""
+    from jaxvrp import parallel
+
+    explicit = [args.coordinator, args.num_processes, args.process_id]
+    if not args.distributed and all(v is None for v in explicit):
+        return False
+    if args.distributed and any(v is not None for v in explicit):
+        raise ValueError(
+            "--distributed detects the cluster; give it or --coordinator / --num-processes "
+            "/ --process-id, not both"
+        )
+    parallel.initialize(args.coordinator, args.num_processes, args.process_id)
+    return True
+
+
 def _train(args) -> int:
+    import jax
+
+    from jaxvrp.parallel import is_main_process
     from jaxvrp.train.run import make_train
 
     config = config_from_args(args)
-    if config.num_devices > 1:
+    if _start_processes(args):
+        if args.num_devices is None:  # every device of every process
+            batch = None if args.per_device_batch is None else args.per_device_batch
+            config = dataclasses.replace(
+                config,
+                num_devices=jax.device_count(),
+                batch_size=config.batch_size if batch is None else batch * jax.device_count(),
+            )
+    elif config.num_devices > 1:
         split_cpu_devices(config.num_devices)
     trainer = make_train(config, args.expert)
-    print(
-        f"jaxvrp train: stage {config.stage}, preset {args.preset}, "
-        f"{config.iterations} iterations of {config.batch_size} episodes "
-        f"(N={config.env.num_customers}, M={config.env.num_vehicles}, "
-        f"k1 in {config.ks[0]}, k2 in {config.ks[1]}, model {trainer.config.model.variant})",
-        flush=True,
-    )
+    main = is_main_process()
+    if main:
+        print(
+            f"jaxvrp train: stage {config.stage}, preset {args.preset}, "
+            f"{config.iterations} iterations of {config.batch_size} episodes "
+            f"(N={config.env.num_customers}, M={config.env.num_vehicles}, "
+            f"k1 in {config.ks[0]}, k2 in {config.ks[1]}, model {trainer.config.model.variant}; "
+            f"{config.num_devices} device(s) x {config.device_batch_size} episodes, "
+            f"{jax.process_count()} process(es))",
+            flush=True,
+        )
     trainer.run(args.out, resume=args.resume, progress=not args.no_progress)
     out = args.out.resolve()
-    print(f"results in {out}: config.json, run.json, metrics.jsonl, checkpoints/", flush=True)
+    if main:
+        print(f"results in {out}: config.json, run.json, metrics.jsonl, checkpoints/", flush=True)
     return 0
 
 
@@ -264,6 +326,12 @@ def _evaluate_parser(sub):
     )
     p.add_argument("--speed-std", type=float, default=0.0, help="travel noise for --file")
     p.add_argument("--label", nargs="+", help="names of the runs in tables and plots")
+    p.add_argument(
+        "--num-devices",
+        type=int,
+        default=1,
+        help="local devices the instances are split over (the same results; default 1)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(handler=_evaluate)
 
@@ -282,9 +350,15 @@ def _evaluate(args) -> int:
         ("--samples", args.samples, 1),
         ("--workers", args.workers, 1),
         ("--vehicles", 1 if args.vehicles is None else args.vehicles, 1),
+        ("--num-devices", args.num_devices, 1),
     ):
         if value < lo:
             raise ValueError(f"{name} must be >= {lo}; got {value}")
+    if args.num_devices > 1:
+        split_cpu_devices(args.num_devices)
+        from jaxvrp.parallel import check_device_count
+
+        check_device_count(args.num_devices)
     if args.out.exists() and not args.out.is_dir():
         raise ValueError(f"--out {args.out} is a file, not a folder")
     if args.speed_std != 0.0 and not args.file:
@@ -318,7 +392,7 @@ def _evaluate(args) -> int:
     common = dict(
         seed=args.seed, expert=expert, samples=args.samples, baselines=not args.no_baselines,
         hindsight_workers=args.workers, hindsight_cache=args.out, labels=labels,
-        progress=not args.no_progress,
+        progress=not args.no_progress, num_devices=args.num_devices,
     )  # fmt: skip
     if args.file:
         result = file_sweep(
@@ -357,6 +431,7 @@ def _evaluate(args) -> int:
         "vehicles": args.vehicles,
         "speed_std": args.speed_std if args.file else None,
         "device": f"{jax.devices()[0].platform} x{jax.local_device_count()}",
+        "num_devices": args.num_devices,
         "seconds": time.perf_counter() - t0,
     }
     paths = write_sweep(result, args.out, settings)
@@ -407,22 +482,6 @@ def build_parser() -> argparse.ArgumentParser:
     _evaluate_parser(sub)
     _plot_parser(sub)
     return parser
-
-
-def split_cpu_devices(n: int) -> None:
-    """Lets `--num-devices N` run data-parallel on a CPU host: jax's CPU platform is
-    split into N devices (`jax_num_cpu_devices`, the in-process form of XLA_FLAGS=
-    --xla_force_host_platform_device_count=N), unless XLA_FLAGS already sets a count or
-    jax has started (then the devices are what they are, and `make_train` says if too
-    few). A GPU or TPU platform is not affected."""
-    import jax
-
-    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
-        return
-    try:
-        jax.config.update("jax_num_cpu_devices", max(n, jax.config.jax_num_cpu_devices))
-    except RuntimeError:  # jax's backends are already up
-        pass
 
 
 def main(argv: list[str] | None = None) -> int:

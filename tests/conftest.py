@@ -8,10 +8,17 @@ import os
 # that each preallocate most of its memory would not fit.
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
-import jax.numpy as jnp
-import pytest
+import jax
 
-from jaxvrp import VRPTW, EnvConfig, Instance
+# Two host CPU devices in every worker (data-parallel tests, `test_parallel.py`): jax's
+# CPU platform is split before any test starts it; single-device code runs on the
+# first, with the host's threads as before. GPU / TPU platforms are not affected.
+jax.config.update("jax_num_cpu_devices", 2)
+
+import jax.numpy as jnp  # noqa: E402
+import pytest  # noqa: E402
+
+from jaxvrp import VRPTW, EnvConfig, Instance  # noqa: E402
 
 TINY_CONFIG = EnvConfig(num_customers=4, num_vehicles=2, horizon=100.0, dynamic_ratio=0.5)
 

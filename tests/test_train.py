@@ -222,39 +222,6 @@ def test_a_run_killed_mid_run_resumes_to_bit_identical_parameters(expert_run, ca
     assert [r["reward"] for r in rows] == [r["reward"] for r in ref]
 
 
-def test_data_parallel_averages_the_devices_gradients_once_and_resumes_exactly(cache_dir, tmp_path):
-    """Two host devices (a subprocess: the count is fixed when jax starts; split as the
-    `jaxvrp` command splits them, `split_cpu_devices`): a
-    MACOPO iteration equals the one assembled by hand from each device's own gradient,
-    averaged (a sum, or a second mean, would scale the gradient norm by 2 or 1/2), the
-    two devices play different episodes, and a two-device run resumed after its first
-    iteration ends bit-identical to an uninterrupted one, whose checkpoint (saved
-    replicated over two devices) loads in the suite's own process."""
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache_dir), "JAX_PLATFORMS": "cpu"}
-    flags = env.pop("XLA_FLAGS", "").split()  # a device count of the suite's own would win
-    env["XLA_FLAGS"] = " ".join(f for f in flags if "host_platform_device_count" not in f)
-    script = os.path.join(os.path.dirname(__file__), "data_parallel_check.py")
-    proc = subprocess.run(
-        [sys.executable, script, str(tmp_path)], env=env, capture_output=True, text=True,
-        timeout=400,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads(proc.stdout)
-    for name in ("grad_norm", "reward", "kl", "log_beta1", "max_decisions"):
-        sharded, by_hand = out[name]
-        assert sharded == pytest.approx(by_hand, rel=1e-5, abs=1e-6), name
-    # Adam's first step is about lr * sign(g): gradients that differ in the last bits
-    # (another compiled program) move the near-zero entries a little, never by a step.
-    assert out["params_diff"] < 0.05 * out["update_size"]
-    assert out["devices_differ"] > 0  # each device its own episodes
-    assert out["local_batch"] == 4
-    assert out["replicas_equal"] and out["log_beta1_moved_twice"]
-    assert out["resume_equal"] and out["restored_equal"]
-    _, params, _ = load_policy(tmp_path / "whole")  # this process: one device by default
-    total = sum(np.abs(np.asarray(x, np.float64)).sum() for x in jax.tree.leaves(params))
-    assert float(total) == out["params_checksum"]
-
-
 # ---------------------------------------------------------------- errors
 
 

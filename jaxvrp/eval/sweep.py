@@ -45,6 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from jaxvrp import parallel
 from jaxvrp.env.config import EnvConfig
 from jaxvrp.env.dynamics import VRPTW
 from jaxvrp.env.heuristics import heuristic_policies
@@ -285,15 +286,33 @@ def sweep_instances(
     hindsight: dict[str, np.ndarray] | None = None,
     seed: int = 0,
     progress: bool = True,
+    num_devices: int = 1,
 ) -> SweepResult:
     """The sweep of `policies` (and the expert, the heuristics unless `baselines` is
     False, and a precomputed hindsight result {reward, served, late, expired} [I]) on
     `instances` [I] of `config` at `views` (default `k_grid(config)`). Each method is
-    compiled once for the set; `seed` drives sampling (and the random baseline)."""
+    compiled once for the set; `seed` drives sampling (and the random baseline).
+
+    With `num_devices` > 1 the instances are split over that many devices
+    (`jaxvrp.parallel`; the set padded with copies of its last instance to a multiple
+    of the count, the copies' results dropped), the parameters replicated. Every
+    instance's episode is computed alone and its PRNG key is its own (the rollout
+    splits one key by instance), so the results are those of one device, exactly."""
     cfg = dataclasses.replace(config, max_k1=None, max_k2=None)
     env = VRPTW(cfg)
     views = k_grid(cfg) if views is None else list(views)
     num = int(instances.ready.shape[0])
+    place, place_batch = (lambda t: t), (lambda t: t)
+    if num_devices > 1:
+        mesh = parallel.make_mesh(num_devices)
+        padded = -(-num // num_devices) * num_devices
+        instances = jax.tree.map(
+            lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], padded - num, axis=0)]), instances
+        )
+        place = lambda t: parallel.put_replicated(t, mesh)  # noqa: E731
+        place_batch = lambda t: parallel.put_batch(t, mesh)  # noqa: E731
+        instances = place_batch(instances)
+    batch = int(instances.ready.shape[0])
     m, n = cfg.num_vehicles, cfg.num_customers
     key = jax.random.key(seed)
     greedy = samples == 1
@@ -325,8 +344,10 @@ def sweep_instances(
     rows, rewards, timings, programs = [], {}, [], {}
     total = sum(len(job[5]) for job in jobs)
     bar = tqdm(total=total, desc=f"sweep {set_name}", unit="view", disable=not progress)
+    key = place(key)
     for label, kind, program, build, params, job_views, job_samples in jobs:
-        k = jnp.zeros((num,), jnp.int32)
+        params = place(params)
+        k = place_batch(jnp.zeros((batch,), jnp.int32))
         t0 = time.perf_counter()
         if program not in programs:  # one compile per model and set, shared by its runs
             run = make_evaluator(env, build, job_samples)
@@ -336,10 +357,11 @@ def sweep_instances(
         run_s, done = 0.0, {}
         for view in job_views:
             if (view.k1, view.k2) not in done:
-                k1 = jnp.full((num,), view.k1, jnp.int32)
-                k2 = jnp.full((num,), view.k2, jnp.int32)
+                k1 = place_batch(jnp.full((batch,), view.k1, jnp.int32))
+                k2 = place_batch(jnp.full((batch,), view.k2, jnp.int32))
                 t0 = time.perf_counter()
-                res = jax.tree.map(np.asarray, compiled(params, key, instances, k1, k2))
+                res = parallel.to_host(compiled(params, key, instances, k1, k2))
+                res = {name: v[:num] for name, v in res.items()}
                 run_s += time.perf_counter() - t0
                 done[(view.k1, view.k2)] = res
             res = done[(view.k1, view.k2)]
@@ -367,6 +389,7 @@ def sweep_instances(
                 "views_run": len(done),
                 "instances": num,
                 "program": list(programs).index(program),  # runs of one model share one
+                "num_devices": num_devices,
             }
         )
     bar.close()
@@ -431,6 +454,7 @@ class SweepSettings:
     hindsight_cache: str | os.PathLike | None = None
     seed: int = 12345
     progress: bool = True
+    num_devices: int = 1  # devices the instances are split over (`sweep_instances`)
 
     @classmethod
     def create(cls, runs, labels=None, expert=None, **kw) -> SweepSettings:
@@ -491,7 +515,7 @@ def sweep_set(
     result = sweep_instances(
         set_name, config, instances, loaded, ref, views=views, samples=settings.samples,
         baselines=settings.baselines, hindsight=hs, seed=settings.seed,
-        progress=settings.progress,
+        progress=settings.progress, num_devices=settings.num_devices,
     )  # fmt: skip
     return SweepResult(result.rows, result.rewards, timings + result.timings)
 
@@ -522,6 +546,7 @@ def k_sweep(
     env_config: EnvConfig | None = None,
     labels: Sequence[str] | None = None,
     progress: bool = True,
+    num_devices: int = 1,
 ) -> SweepResult:
     """The full protocol of SPEC section 6 for trained `runs` (directories or shipped
     names): for each problem size N in `sizes`, `num_instances` instances of the
@@ -530,11 +555,13 @@ def k_sweep(
     FO `expert` (default: `default_expert` of the first run; it must be a stage-1 run),
     the heuristics, and with `hindsight_time` the PyVRP reference (seconds per
     instance, or {N: seconds}), kept in (and reused from) `hindsight_cache`, a folder,
-    when given. Sets are named "N=50, M=10"."""
+    when given. Sets are named "N=50, M=10". With `num_devices` > 1 each set's
+    instances are split over that many devices (the same results, see
+    `sweep_instances`)."""
     settings = SweepSettings.create(
         runs, labels, expert, samples=samples, baselines=baselines,
         hindsight_workers=hindsight_workers, hindsight_cache=hindsight_cache, seed=seed,
-        progress=progress,
+        progress=progress, num_devices=num_devices,
     )  # fmt: skip
     base = env_config if env_config is not None else read_config(run_path(runs[0])).env
     results = []
@@ -569,6 +596,7 @@ def file_sweep(
     hindsight_cache: str | os.PathLike | None = None,
     labels: Sequence[str] | None = None,
     progress: bool = True,
+    num_devices: int = 1,
 ) -> SweepResult:
     """The sweep on instance files (`jaxvrp.read_instance`: Solomon or VRPLIB), one set
     per file named by its stem, each a single instance with `num_vehicles` vehicles
@@ -579,7 +607,7 @@ def file_sweep(
     settings = SweepSettings.create(
         runs, labels, expert, samples=samples, baselines=baselines,
         hindsight_workers=hindsight_workers, hindsight_cache=hindsight_cache, seed=seed,
-        progress=progress,
+        progress=progress, num_devices=num_devices,
     )  # fmt: skip
     names = [Path(p).stem for p in paths]
     if len(set(names)) != len(names):

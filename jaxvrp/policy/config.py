@@ -8,6 +8,7 @@ import dataclasses
 from jaxvrp.env.config import is_finite, is_int
 
 VARIANTS = ("fast", "transformer")
+MATMUL_DTYPES = ("float32", "bfloat16")
 
 
 def _check_model(ok: bool, field: str, allowed: str, value: object) -> None:
@@ -34,6 +35,11 @@ class ModelConfig:
       clip: C of the pointer head, logits = C tanh(compatibility).
       share_value: the value head shares the trunk with the policy head (the paper's
         shared-parameter loss); False gives the critic a trunk of its own.
+      matmul_dtype: "float32" (default) or "bfloat16": the inputs of every matrix
+        product rounded to bfloat16, the sums accumulated and returned in float32
+        (mixed precision, for GPUs / TPUs with bf16 matrix units). Parameters,
+        optimiser states, layer norms, softmaxes and the logits stay float32, so a
+        checkpoint loads under either setting.
     """
 
     variant: str = "auto"
@@ -44,6 +50,7 @@ class ModelConfig:
     ff_dim: int = 512
     clip: float = 10.0
     share_value: bool = True
+    matmul_dtype: str = "float32"
 
     def __post_init__(self) -> None:
         v = self.variant
@@ -57,6 +64,8 @@ class ModelConfig:
         _check_model(is_finite(c) and c > 0, "clip", "a finite number > 0", c)
         s = self.share_value
         _check_model(isinstance(s, bool), "share_value", "a bool", s)
+        v = self.matmul_dtype
+        _check_model(v in MATMUL_DTYPES, "matmul_dtype", f"one of {MATMUL_DTYPES}", v)
 
     @classmethod
     def small(cls, **overrides) -> ModelConfig:

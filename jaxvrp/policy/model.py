@@ -103,6 +103,7 @@ class PolicyModel:
         chunk: int = 16,
         group: int = 128,
         remat: bool = True,
+        shards: int = 1,
     ) -> tuple[jax.Array, jax.Array]:
         """(logits [B, T, 1+K2], values [B, T]) of a batch of recorded episodes:
         `instances` [B], `observations` [B, T, ...] (e.g. `Trajectory.observation`),
@@ -118,12 +119,22 @@ class PolicyModel:
         last live decision. Outputs at steps that no chunk ran are 0; every live
         decision is computed. Differentiable (each chunk is rematerialised in the
         backward pass unless `remat=False`); jit it at the call site.
+
+        `shards` S (a divisor of B; data parallelism over S devices, the batch split
+        into S contiguous parts, one per device): the sorting and grouping happen within
+        each part, group g of every part running together (vmapped), so no episode
+        leaves its device (a global sort would gather the whole batch onto each). The
+        outputs at live decisions do not depend on S.
         """
         t = observations.action_mask.shape[1]
         b = observations.action_mask.shape[0]
+        if not (isinstance(shards, int) and shards >= 1 and b % shards == 0):
+            raise ValueError(f"shards must be an int >= 1 dividing the batch {b}; got {shards!r}")
         valid = jnp.ones((b, t), bool) if valid is None else valid
         chunk = max(1, min(chunk, t))
-        group = group if 0 < group <= b and b % group == 0 else b
+        part = b // shards  # episodes per shard
+        group = group if 0 < group <= part and part % group == 0 else part
+        groups = part // group
         num_chunks = -(-t // chunk)
         pad = num_chunks * chunk - t
         views = (observations, critic_observations)
@@ -135,7 +146,8 @@ class PolicyModel:
             valid = jnp.concatenate([valid, jnp.zeros((b, pad), bool)], axis=1)
         # Live steps of an episode: up to its last valid decision.
         steps = jnp.max(jnp.where(valid, jnp.arange(1, t + pad + 1), 0), axis=1)  # [B]
-        order = jnp.argsort(-steps, stable=True)  # longest first
+        steps = steps.reshape(shards, part)
+        order = jnp.argsort(-steps, axis=1, stable=True)  # [S, part], longest first
         net = self._network(matmul=True)
         variables = {"params": params}
 
@@ -145,11 +157,12 @@ class PolicyModel:
                 return net.apply(variables, cache, obs, method=PolicyNetwork.decode_many)
             return net.apply(variables, cache, obs, critic_obs, method=PolicyNetwork.decode_pair)
 
-        batched = jax.vmap(decode)  # [G] caches, [G, chunk] observations
+        batched = jax.vmap(jax.vmap(decode))  # [S, G] caches, [S, G, chunk] observations
+        encode = jax.vmap(jax.vmap(lambda i: net.apply(variables, i, method=PolicyNetwork.encode)))
 
         def run_group(args):
-            insts, views, longest = args  # [G], [nC, G, chunk, ...], []
-            caches = jax.vmap(lambda i: net.apply(variables, i, method=PolicyNetwork.encode))(insts)
+            insts, views, longest = args  # [S, G], [nC, S, G, chunk, ...], [] (over S)
+            caches = encode(insts)
             shapes = jax.eval_shape(batched, caches, jax.tree.map(lambda x: x[0], views))
 
             def skip(caches, part):
@@ -165,21 +178,32 @@ class PolicyModel:
                 run = jax.checkpoint(run)
             return jax.lax.map(lambda a: run(*a), (jnp.arange(num_chunks), views))
 
-        def by_group(x):  # [B, ...] -> sorted [B / G, G, ...]
-            return x[order].reshape(b // group, group, *x.shape[1:])
+        def sort(x):  # [B, ...] -> [S, part, ...], each part longest first
+            x = x.reshape(shards, part, *x.shape[1:])
+            return jax.vmap(lambda v, o: v[o])(x, order)
 
-        def by_chunk(x):  # [B, T', ...] -> sorted [B / G, nC, G, chunk, ...]
-            x = by_group(x).reshape(b // group, group, num_chunks, chunk, *x.shape[2:])
-            return jnp.swapaxes(x, 1, 2)
+        def by_group(x):  # [B, ...] -> [nG, S, G, ...]
+            x = sort(x).reshape(shards, groups, group, *x.shape[1:])
+            return jnp.swapaxes(x, 0, 1)
 
-        longest = steps[order].reshape(b // group, group)[:, 0]
+        def by_chunk(x):  # [B, T', ...] -> [nG, nC, S, G, chunk, ...]
+            x = by_group(x).reshape(groups, shards, group, num_chunks, chunk, *x.shape[2:])
+            return jnp.moveaxis(x, 3, 1)
+
+        # A group's chunks run while any of its S parts has live steps left.
+        longest = jnp.max(sort(steps.reshape(b)).reshape(shards, groups, group)[:, :, 0], axis=0)
         inputs = (jax.tree.map(by_group, instances), jax.tree.map(by_chunk, views), longest)
-        out = jax.lax.map(run_group, inputs)  # [B / G, nC, G, chunk, ...]
-        logits, values = jax.tree.map(
-            lambda x: jnp.swapaxes(x, 1, 2).reshape(b, num_chunks * chunk, *x.shape[4:]), out
-        )
-        inverse = jnp.argsort(order)
-        return logits[inverse, :t], values[inverse, :t]
+        out = jax.lax.map(run_group, inputs)  # [nG, nC, S, G, chunk, ...]
+
+        def unsort(x):  # -> [B, T', ...] in the input order
+            rest = x.shape[5:]
+            x = jnp.moveaxis(x, 1, 3).reshape(groups, shards, group, num_chunks * chunk, *rest)
+            x = jnp.swapaxes(x, 0, 1).reshape(shards, part, num_chunks * chunk, *rest)
+            inverse = jnp.argsort(order, axis=1)
+            return jax.vmap(lambda v, o: v[o])(x, inverse).reshape(b, *x.shape[2:])
+
+        logits, values = jax.tree.map(unsort, out)
+        return logits[:, :t], values[:, :t]
 
     def num_params(self, params: Params) -> int:
         return sum(int(x.size) for x in jax.tree.leaves(params))

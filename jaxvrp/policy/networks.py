@@ -22,6 +22,7 @@ exactly 0 and nothing it holds can reach the output.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -45,7 +46,44 @@ def pointer_logits(compat: jax.Array, mask: jax.Array, clip: float) -> jax.Array
     return masked_fill(clip * jnp.tanh(compat), mask)
 
 
-def head_scores(keys: jax.Array, q: jax.Array, matmul: bool) -> jax.Array:
+def compute_dtype(name: str):
+    """`ModelConfig.matmul_dtype` as the dtype of the products' inputs (None: float32)."""
+    return None if name == "float32" else jnp.dtype(name)
+
+
+def matmul(a: jax.Array, b: jax.Array, dtype=None) -> jax.Array:
+    """a @ b; with `dtype` (bfloat16) its inputs rounded to it, the products summed and
+    returned in float32."""
+    if dtype is None:
+        return a @ b
+    return jnp.matmul(a.astype(dtype), b.astype(dtype), preferred_element_type=jnp.float32)
+
+
+def einsum(spec: str, a: jax.Array, b: jax.Array, dtype=None) -> jax.Array:
+    """`jnp.einsum` of two operands, in `dtype` with float32 sums as `matmul`."""
+    if dtype is None:
+        return jnp.einsum(spec, a, b)
+    return jnp.einsum(spec, a.astype(dtype), b.astype(dtype), preferred_element_type=jnp.float32)
+
+
+class Dense(nn.Module):
+    """`nn.Dense`'s layer (the same parameters: kernel [in, out], bias [out], float32,
+    the same initialisers) whose product runs in `dtype` (None: float32) with float32
+    sums (`matmul`)."""
+
+    features: int
+    dtype: Any = None
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param(
+            "kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features), jnp.float32
+        )
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        return matmul(x, kernel, self.dtype) + bias
+
+
+def head_scores(keys: jax.Array, q: jax.Array, matmul: bool, dtype=None) -> jax.Array:
     """[T, H, C]: q[t, h] . K[h, :, c] for keys [H, dh, C] and queries [T, H, dh].
 
     `matmul=False` writes it as dh fused multiply-adds, the fastest form for one query
@@ -54,59 +92,62 @@ def head_scores(keys: jax.Array, q: jax.Array, matmul: bool) -> jax.Array:
     many queries share the keys, as in the training pass over a whole episode.
     """
     if matmul:
-        return jnp.swapaxes(jnp.einsum("htd,hdc->htc", jnp.swapaxes(q, 0, 1), keys), 0, 1)
+        return jnp.swapaxes(einsum("htd,hdc->htc", jnp.swapaxes(q, 0, 1), keys, dtype), 0, 1)
     out = keys[None, :, 0] * q[:, :, 0, None]
     for j in range(1, keys.shape[1]):
         out = out + keys[None, :, j] * q[:, :, j, None]
     return out
 
 
-def head_read(w: jax.Array, values: jax.Array, matmul: bool) -> jax.Array:
+def head_read(w: jax.Array, values: jax.Array, matmul: bool, dtype=None) -> jax.Array:
     """[T, H, dh]: sum_c w[t, h, c] V[h, :, c] for weights [T, H, C] and values [H, dh, C]."""
     if matmul:
-        return jnp.swapaxes(jnp.einsum("htc,hdc->htd", jnp.swapaxes(w, 0, 1), values), 0, 1)
-    return jnp.einsum("thc,hdc->thd", w, values)
+        return jnp.swapaxes(einsum("htc,hdc->htd", jnp.swapaxes(w, 0, 1), values, dtype), 0, 1)
+    return einsum("thc,hdc->thd", w, values, dtype)
 
 
 class FeedForward(nn.Module):
     """Position-wise two-layer MLP (ReLU), back to the input width."""
 
     hidden: int
+    dtype: Any = None  # of the products (`Dense`)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        h = nn.relu(nn.Dense(self.hidden, name="hidden")(x))
-        return nn.Dense(x.shape[-1], name="output")(h)
+        h = nn.relu(Dense(self.hidden, self.dtype, name="hidden")(x))
+        return Dense(x.shape[-1], self.dtype, name="output")(h)
 
 
 class ValueHead(nn.Module):
     """[] value from a context vector."""
 
     width: int
+    dtype: Any = None  # of the products (`Dense`)
 
     @nn.compact
     def __call__(self, ctx: jax.Array) -> jax.Array:
-        h = nn.relu(nn.Dense(self.width, name="hidden")(ctx))
-        return nn.Dense(1, name="output")(h)[0]
+        h = nn.relu(Dense(self.width, self.dtype, name="hidden")(ctx))
+        return Dense(1, self.dtype, name="output")(h)[0]
 
 
 class MaskedSelfAttention(nn.Module):
     """Multi-head self-attention over [T, D] tokens; keys restricted to `mask` [T]."""
 
     num_heads: int
+    dtype: Any = None  # of the products (`Dense`)
 
     @nn.compact
     def __call__(self, x: jax.Array, mask: jax.Array) -> jax.Array:
         t, d = x.shape
-        h = self.num_heads
-        qkv = nn.Dense(3 * d, name="qkv")(x).reshape(t, 3, h, d // h)
+        h, dt = self.num_heads, self.dtype
+        qkv = Dense(3 * d, dt, name="qkv")(x).reshape(t, 3, h, d // h)
         # Heads first ([H, T, dh]): the batched products then need no transposes
         # (reading the values into [T, H, dh] directly cost a third of the layer).
         q, k, v = (jnp.swapaxes(qkv[:, i], 0, 1) for i in range(3))
-        scores = jnp.einsum("hqd,hkd->hqk", q, k) / math.sqrt(d // h)
+        scores = einsum("hqd,hkd->hqk", q, k, dt) / math.sqrt(d // h)
         weights = jax.nn.softmax(masked_fill(scores, mask[None, None, :]), axis=-1)
-        out = jnp.einsum("hqk,hkd->hqd", weights, v)
-        return nn.Dense(d, name="out")(jnp.swapaxes(out, 0, 1).reshape(t, d))
+        out = einsum("hqk,hkd->hqd", weights, v, dt)
+        return Dense(d, dt, name="out")(jnp.swapaxes(out, 0, 1).reshape(t, d))
 
 
 class TransformerTrunk(nn.Module):
@@ -121,34 +162,36 @@ class TransformerTrunk(nn.Module):
     @nn.compact
     def __call__(self, self_in, depot_in, veh_in, veh_mask, cust_in, cust_mask):
         cfg = self.config
-        d = cfg.embed_dim
+        d, dt = cfg.embed_dim, compute_dtype(cfg.matmul_dtype)
         # Empty slots hold zeros already; zeroing them here keeps any garbage finite.
         veh_in = jnp.where(veh_mask[:, None], veh_in, 0.0)
         cust_in = jnp.where(cust_mask[:, None], cust_in, 0.0)
         k1 = veh_in.shape[0]
         x = jnp.concatenate(
             [
-                nn.Dense(d, name="embed_self")(self_in)[None],
-                nn.Dense(d, name="embed_depot")(depot_in)[None],
-                nn.Dense(d, name="embed_vehicle")(veh_in),
-                nn.Dense(d, name="embed_customer")(cust_in),
+                Dense(d, dt, name="embed_self")(self_in)[None],
+                Dense(d, dt, name="embed_depot")(depot_in)[None],
+                Dense(d, dt, name="embed_vehicle")(veh_in),
+                Dense(d, dt, name="embed_customer")(cust_in),
             ]
         )  # [T, D], T = 2 + K1 + K2
         valid = jnp.concatenate([jnp.ones((2,), bool), veh_mask, cust_mask])
         for i in range(cfg.num_layers):
-            x = x + MaskedSelfAttention(cfg.num_heads, name=f"attention_{i}")(
+            x = x + MaskedSelfAttention(cfg.num_heads, dt, name=f"attention_{i}")(
                 nn.LayerNorm(name=f"norm_attention_{i}")(x), valid
             )
-            x = x + FeedForward(cfg.ff_dim, name=f"ff_{i}")(nn.LayerNorm(name=f"norm_ff_{i}")(x))
+            x = x + FeedForward(cfg.ff_dim, dt, name=f"ff_{i}")(
+                nn.LayerNorm(name=f"norm_ff_{i}")(x)
+            )
         x = nn.LayerNorm(name="norm_out")(x)
         pooled = jnp.sum(jnp.where(valid[:, None], x, 0.0), axis=0) / jnp.sum(valid)
         ctx = jnp.concatenate([x[0], pooled])
         if not self.with_pointer:
             return None, ctx
-        query = nn.Dense(d, name="pointer_query")(ctx)
+        query = Dense(d, dt, name="pointer_query")(ctx)
         targets = jnp.concatenate([x[1:2], x[2 + k1 :]])  # depot, customer slots
-        keys = nn.Dense(d, name="pointer_key")(targets)
-        return keys @ query / math.sqrt(d), ctx
+        keys = Dense(d, dt, name="pointer_key")(targets)
+        return matmul(keys, query, dt) / math.sqrt(d), ctx
 
 
 class FastTrunk(nn.Module):
@@ -166,32 +209,38 @@ class FastTrunk(nn.Module):
     def setup(self):
         cfg = self.config
         d, layers = cfg.embed_dim, cfg.decoder_layers
-        self.static_embed = nn.Dense(d)
+        dt = self.dtype
+        self.static_embed = Dense(d, dt)
         self.static_norm = [nn.LayerNorm() for _ in range(cfg.num_layers)]
-        self.static_ff = [FeedForward(cfg.ff_dim) for _ in range(cfg.num_layers)]
+        self.static_ff = [FeedForward(cfg.ff_dim, dt) for _ in range(cfg.num_layers)]
         self.static_out_norm = nn.LayerNorm()
         # Keys and values of every round (+ the pointer keys), from the embedding alone;
         # separate layers, since slices of one fused projection cost copies in backward.
-        self.static_proj = [nn.Dense(d) for _ in range(2 * layers + int(self.with_pointer))]
-        self.context_embed = nn.Dense(d)
+        self.static_proj = [Dense(d, dt) for _ in range(2 * layers + int(self.with_pointer))]
+        self.context_embed = Dense(d, dt)
         self.query_norm = [nn.LayerNorm() for _ in range(layers)]
-        self.query_proj = [nn.Dense(d) for _ in range(layers)]
+        self.query_proj = [Dense(d, dt) for _ in range(layers)]
         # Keys and values linear in a few raw features, applied on the query side
         # (`LinearTokens`): the customers' dynamic part, and the other tokens (the depot
         # and the vehicles, one set).
         h, mm = cfg.num_heads, self.matmul
-        self.dynamic_kv = [LinearTokens(NUM_DYNAMIC, d, h, mm) for _ in range(layers)]
-        self.other_kv = [LinearTokens(NUM_OTHER, d, h, mm) for _ in range(layers)]
-        self.attn_out = [nn.Dense(d) for _ in range(layers)]
+        self.dynamic_kv = [LinearTokens(NUM_DYNAMIC, d, h, mm, dtype=dt) for _ in range(layers)]
+        self.other_kv = [LinearTokens(NUM_OTHER, d, h, mm, dtype=dt) for _ in range(layers)]
+        self.attn_out = [Dense(d, dt) for _ in range(layers)]
         # One feed-forward block after the last round (an attention-model decoder has
         # none): per-round blocks would triple the cost of a decision.
         self.ff_norm = nn.LayerNorm()
-        self.ff = FeedForward(cfg.ff_dim)
+        self.ff = FeedForward(cfg.ff_dim, dt)
         self.out_norm = nn.LayerNorm()
         if self.with_pointer:
-            self.pointer_query = nn.Dense(d)
-            self.pointer_dynamic = LinearTokens(NUM_DYNAMIC, d, 1, mm, value=False)
-            self.pointer_other = LinearTokens(NUM_OTHER, d, 1, mm, value=False)
+            self.pointer_query = Dense(d, dt)
+            self.pointer_dynamic = LinearTokens(NUM_DYNAMIC, d, 1, mm, value=False, dtype=dt)
+            self.pointer_other = LinearTokens(NUM_OTHER, d, 1, mm, value=False, dtype=dt)
+
+    @property
+    def dtype(self):
+        """Of the matrix products (`ModelConfig.matmul_dtype`; None: float32)."""
+        return compute_dtype(self.config.matmul_dtype)
 
     def encode(self, static_in: jax.Array) -> tuple[jax.Array, ...]:
         """2L (+1) arrays [H, D/H, C]: keys and values of every round (and the pointer
@@ -230,13 +279,13 @@ class FastTrunk(nn.Module):
         for i in range(cfg.decoder_layers):
             q = self.query_proj[i](self.query_norm[i](ctx))  # [T, D]
             dyn_kv, other_kv = self.dynamic_kv[i], self.other_kv[i]
-            cust = head_scores(table[2 * i], q.reshape(-1, h, dh), self.matmul)
+            cust = head_scores(table[2 * i], q.reshape(-1, h, dh), self.matmul, self.dtype)
             cust = cust + dyn_kv.scores(dyn, q)  # [T, H, C]
             rest = other_kv.scores(other, q)  # [T, H, 1+K1]
             w_cust, w_rest = two_part_softmax(
                 cust * scale, cust_mask[:, None], rest * scale, other_mask[:, None]
             )
-            read = head_read(w_cust, table[2 * i + 1], self.matmul).reshape(-1, d)
+            read = head_read(w_cust, table[2 * i + 1], self.matmul, self.dtype).reshape(-1, d)
             read = read + dyn_kv.read(dyn, w_cust) + other_kv.read(other, w_rest)
             ctx = ctx + self.attn_out[i](read)
         ctx = ctx + self.ff(self.ff_norm(ctx))
@@ -245,7 +294,7 @@ class FastTrunk(nn.Module):
             return None, None, ctx
         q = self.pointer_query(ctx)  # [T, D], one head
         ptr_keys = table[2 * cfg.decoder_layers].reshape(1, d, -1)  # [1, D, C]
-        cust = head_scores(ptr_keys, q[:, None], self.matmul)[:, 0]
+        cust = head_scores(ptr_keys, q[:, None], self.matmul, self.dtype)[:, 0]
         cust = cust + self.pointer_dynamic.scores(dyn, q)[:, 0]  # [T, C]
         depot = self.pointer_other.scores(other[..., :1], q)[:, 0, 0]  # [T]
         return cust / math.sqrt(d), depot / math.sqrt(d), ctx
@@ -308,6 +357,7 @@ class LinearTokens(nn.Module):
     heads: int
     matmul: bool = False  # see `head_scores`
     value: bool = True
+    dtype: Any = None  # of the matrix products (`matmul`)
 
     def setup(self):
         init = nn.initializers.lecun_normal()
@@ -317,9 +367,10 @@ class LinearTokens(nn.Module):
 
     def scores(self, x: jax.Array, q: jax.Array) -> jax.Array:
         """[T, H, n]: per-head q_h . k_i,h for tokens x [T, F, n] and queries q [T, D]."""
-        u = (q @ block_diagonal(self.w_key, self.heads)).reshape(-1, self.heads, self.features)
+        u = matmul(q, block_diagonal(self.w_key, self.heads), self.dtype)
+        u = u.reshape(-1, self.heads, self.features)
         if self.matmul:
-            return jnp.einsum("thf,tfn->thn", u, x)
+            return einsum("thf,tfn->thn", u, x, self.dtype)
         out = u[:, :, 0, None] * x[:, None, 0]  # F fused multiply-adds
         for f in range(1, self.features):
             out = out + u[:, :, f, None] * x[:, None, f]
@@ -328,8 +379,8 @@ class LinearTokens(nn.Module):
     def read(self, x: jax.Array, w: jax.Array) -> jax.Array:
         """[T, D]: every head's sum_i w[t, h, i] v_i,h for tokens x [T, F, n] and weights
         w [T, H, n], heads side by side."""
-        z = jnp.einsum("thn,tfn->thf", w, x).reshape(w.shape[0], -1)  # [T, H*F]
-        return z @ block_diagonal(self.w_value, self.heads).T
+        z = einsum("thn,tfn->thf", w, x, self.dtype).reshape(w.shape[0], -1)  # [T, H*F]
+        return matmul(z, block_diagonal(self.w_value, self.heads).T, self.dtype)
 
 
 def _same_vehicle_slots(a: tuple, b: tuple) -> tuple[tuple, tuple]:
@@ -382,7 +433,7 @@ class PolicyNetwork(nn.Module):
             self.actor = TransformerTrunk(cfg)
             critic = TransformerTrunk(cfg, with_pointer=False)
         self.critic = None if cfg.share_value else critic
-        self.value_head = ValueHead(cfg.embed_dim)
+        self.value_head = ValueHead(cfg.embed_dim, compute_dtype(cfg.matmul_dtype))
 
     def __call__(self, obs: Observation) -> tuple[jax.Array, jax.Array]:
         """(logits [1+K2], value []) from the observation alone."""

@@ -18,6 +18,7 @@ PRESETS = ("cpu", "paper")
 # Fields added after run directories were first written, with the value that older runs
 # used without naming it: a stored config that lacks one of them still loads, as it ran.
 ADDED_FIELDS: dict[str, Any] = {"lr_schedule": "constant", "num_devices": 1}
+ADDED_MODEL_FIELDS: dict[str, Any] = {"matmul_dtype": "float32"}
 
 
 def _check(ok: bool, field: str, allowed: str, value: object) -> None:
@@ -37,15 +38,15 @@ class TrainConfig:
         stage (`stage_env`), so `max_k1` / `max_k2` here are ignored.
       model: the policy / critic network (its variant resolved when the run starts).
       batch_size: episodes per iteration, over all devices.
-      num_devices: local devices the batch is split over (data parallelism, each
-        device `batch_size / num_devices` episodes; 1 = one device, the exact
-        single-device program). Each device's loss is a mean over its own live
-        decisions (advantages normalised over them too) and the devices' gradients are
-        averaged, so it is the mean of per-device losses, not one mean over the whole
-        batch. Part of the run: a different split draws other episodes. On CPU the host
-        is split into N devices before jax starts (XLA_FLAGS=
-        --xla_force_host_platform_device_count=N or jax_num_cpu_devices; the `jaxvrp`
-        command does it itself).
+      num_devices: devices the batch is split over (data parallelism over a 1-D mesh,
+        `jaxvrp.parallel`): each device plays `device_batch_size` = batch_size /
+        num_devices of the episodes, the parameters and optimiser states replicated;
+        with several processes (`jax.distributed`), the devices of all of them. The
+        program is the single-device one partitioned by XLA, so any count draws the
+        same episodes and takes the same update (up to the order of floating-point
+        sums); a run may resume on another count. On CPU the host is split into N
+        devices before jax starts (XLA_FLAGS=--xla_force_host_platform_device_count=N
+        or jax_num_cpu_devices; the `jaxvrp` command does it itself).
       iterations: iterations of the whole stage (`epochs * iterations_per_epoch` in the
         paper's terms).
       iterations_per_epoch: for reporting only (the paper's epoch is 2,500 iterations).
@@ -116,7 +117,8 @@ class TrainConfig:
         _check(
             is_int(v) and v >= 1 and self.batch_size % v == 0,
             "num_devices",
-            f"an int >= 1 that divides batch_size = {self.batch_size}",
+            f"an int >= 1 that divides batch_size = {self.batch_size} (batch_size is the "
+            "global batch: device_batch_size x num_devices)",
             v,
         )
         for name in ("learning_rate", "return_scale"):
@@ -158,6 +160,11 @@ class TrainConfig:
             _check(False, "init_from_expert", "False for stage 'expert'", True)
 
     # ------------------------------------------------------------------ derived
+
+    @property
+    def device_batch_size(self) -> int:
+        """Episodes per device and iteration: batch_size / num_devices."""
+        return self.batch_size // self.num_devices
 
     @property
     def ks(self) -> tuple[tuple[int, int], tuple[int, int]]:
@@ -218,7 +225,10 @@ class TrainConfig:
             raise ValueError(f"a TrainConfig must be a JSON object; got {type(data).__name__}")
         fields = {**ADDED_FIELDS, **data}
         fields["env"] = _dataclass_from(EnvConfig, fields.get("env", {}))
-        fields["model"] = _dataclass_from(ModelConfig, fields.get("model", {}))
+        model = fields.get("model", {})
+        if isinstance(model, dict):
+            model = {**ADDED_MODEL_FIELDS, **model}
+        fields["model"] = _dataclass_from(ModelConfig, model)
         return _dataclass_from(cls, fields)
 
 

@@ -6,7 +6,13 @@ complete one.
 Resuming is exact: the whole `TrainState` (PRNG key included) is checkpointed, and the
 chunks of a resumed run fall on the same iteration boundaries as those of an
 uninterrupted run (multiples of `chunk_iterations`), so both run the same compiled
-programs on the same inputs and end with bit-identical parameters.
+programs on the same inputs and end with bit-identical parameters (on the same number of
+devices; a resume on another count plays the same episodes, equal up to rounding).
+
+In a multi-process run (`jaxvrp.parallel.initialize`) every process runs the same
+chunks on its own devices' part of the batch; only process 0 writes the config, the
+metrics, TensorBoard events and the progress bar, and the checkpoints go through orbax's
+multi-host save (every process takes part, process 0 writes the replicated state once).
 """
 
 from __future__ import annotations
@@ -23,10 +29,11 @@ from typing import Any
 import jax
 import numpy as np
 
+from jaxvrp import parallel
 from jaxvrp.policy.model import PolicyModel
 from jaxvrp.train import checkpoint as ckpt
 from jaxvrp.train.config import TrainConfig
-from jaxvrp.train.stages import Stage, TrainState, check_device_count
+from jaxvrp.train.stages import Stage, TrainState
 
 # Shown on the progress bar, in this order, when the stage reports them.
 PROGRESS_FIELDS = ("reward", "loss", "kl", "beta1")
@@ -48,8 +55,9 @@ class Trainer:
         return self.stage.init(jax.random.key(self.config.seed), init_params)
 
     def chunk_fn(self) -> Callable:
-        """`chunk(state, expert_params, length) -> (state, metrics [length])`, jitted."""
-        return jax.jit(self.stage.run_chunk, static_argnums=2)
+        """`chunk(state, expert_params, length) -> (state, metrics [length])`, jitted
+        with the state donated (`Stage.jit_chunk`)."""
+        return self.stage.jit_chunk(donate=True)
 
     def schedule(self, start: int) -> list[int]:
         """Chunk lengths from iteration `start` to the end, on multiples of
@@ -68,12 +76,13 @@ class Trainer:
         """Trains into `out_dir` (created), or continues the run there with `resume`.
         Returns the final state."""
         out = Path(out_dir)
+        main = parallel.is_main_process()
         state = self.stage.replicate(self._prepare(out, resume))
         expert = self.expert_params if self.config.stage == "macopo" else None
         expert = self.stage.replicate(expert)
         lengths = self.schedule(int(state.iteration))
-        bar = _progress(self.config, int(state.iteration), progress)
-        writer = _tensorboard(out)
+        bar = _progress(self.config, int(state.iteration), progress and main)
+        writer = _tensorboard(out) if main else None
         chunk = self.chunk_fn()
         compiled: dict[int, Any] = {}
         every = self.config.checkpoint_every
@@ -88,11 +97,13 @@ class Trainer:
                         f"{time.perf_counter() - t0:.1f} s",
                     )
                 t0 = time.perf_counter()
+                # `state` is donated: the name is rebound to the new state at once.
                 state, metrics = compiled[length](state, expert)
                 metrics = jax.device_get(metrics)
                 seconds = time.perf_counter() - t0
                 rows = self._rows(metrics, int(state.iteration), length, seconds)
-                _append_metrics(out, rows, writer)
+                if main:
+                    _append_metrics(out, rows, writer)
                 end = int(state.iteration)
                 last = i == len(lengths) - 1
                 if last or (end // self.config.chunk_iterations) % every == 0:
@@ -112,16 +123,24 @@ class Trainer:
     # ------------------------------------------------------------------ internals
 
     def _prepare(self, out: Path, resume: bool) -> TrainState:
-        """Creates or checks the run directory; the state to start from."""
+        """Creates or checks the run directory; the state to start from. Every process
+        checks the directory before any writes it (the same checks on the same files,
+        so all raise or none does); process 0 writes."""
         config_path = out / ckpt.CONFIG_FILE
-        if config_path.exists():
+        exists = config_path.exists()
+        parallel.barrier("jaxvrp:checked-run-dir")
+        main = parallel.is_main_process()
+        if exists:
             if not resume:
                 raise ValueError(
                     f"{out} already holds a run ({ckpt.CONFIG_FILE}); pass --resume to "
                     "continue it, or choose another --out"
                 )
             stored = ckpt.read_config(out)
-            diff = ckpt.config_differences(stored, self.config)
+            # The device count splits the same episodes differently: a run may go on
+            # on another count.
+            ignore = ("iterations", "num_devices")
+            diff = ckpt.config_differences(stored, self.config, ignore=ignore)
             if diff:
                 raise ValueError(
                     f"{out} holds another run's config: it differs in {', '.join(diff)}"
@@ -133,19 +152,23 @@ class Trainer:
                     f"{out} has a checkpoint at iteration {step}, past the "
                     f"{self.config.iterations} iterations asked for: pass --iterations >= {step}"
                 )
-            if stored.iterations != self.config.iterations:
+            if main and stored != self.config:
                 ckpt.write_json_atomic(config_path, self.config.to_json())
             if step is not None:
                 state = ckpt.restore_checkpoint(out, jax.eval_shape(self.init_state), step)
-                _truncate_metrics(out, step)
+                if main:
+                    _truncate_metrics(out, step)
+                parallel.barrier("jaxvrp:prepared-run-dir")
                 return state
-        else:
+        elif main:
             out.mkdir(parents=True, exist_ok=True)
             ckpt.write_json_atomic(config_path, self.config.to_json())
             expert = None if self.expert_dir is None else str(self.expert_dir)
             info = ckpt.run_info(expert, self.expert_iteration)
             ckpt.write_json_atomic(out / ckpt.RUN_FILE, json.dumps(info, indent=2))
-        _truncate_metrics(out, 0)
+        if main:
+            _truncate_metrics(out, 0)
+        parallel.barrier("jaxvrp:prepared-run-dir")
         return self.init_state()
 
     def _check_same_expert(self, out: Path) -> None:
@@ -181,7 +204,7 @@ def make_train(config: TrainConfig, expert_dir: str | os.PathLike | None = None)
     expert, its latest complete checkpoint) and checks it matches (N, M, the rest of the
     instance distribution, the model); `ValueError` names what is wrong."""
     config = dataclasses.replace(config, model=config.model.resolved())
-    check_device_count(config.num_devices)
+    parallel.check_device_count(config.num_devices)
     needs_expert = config.stage == "macopo" or config.init_from_expert
     if not needs_expert:
         if expert_dir is not None:

@@ -19,12 +19,11 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
-from jax.sharding import Mesh, NamedSharding
-from jax.sharding import PartitionSpec as P
+from jax.sharding import Mesh
 
+from jaxvrp import parallel
 from jaxvrp.env.dynamics import VRPTW
 from jaxvrp.env.rollout import episode_outcomes, rollout
 from jaxvrp.policy.model import ModelPolicy, PolicyModel
@@ -32,7 +31,6 @@ from jaxvrp.train import losses
 from jaxvrp.train.config import TrainConfig
 
 Params = Any
-AXIS = "data"  # the mesh axis the batch is split over (num_devices > 1)
 
 
 @struct.dataclass
@@ -81,9 +79,10 @@ class Stage:
 
     def init(self, key: jax.Array, params: Params | None = None) -> TrainState:
         """The state before the first iteration: fresh parameters from `key` unless
-        `params` are given (e.g. the expert's). Consumes `key`."""
+        `params` are given (e.g. the expert's; copied, since a training chunk donates
+        its state's buffers). Consumes `key`."""
         key, sub = jax.random.split(key)
-        params = self.model.init(sub) if params is None else params
+        params = self.model.init(sub) if params is None else jax.tree.map(jnp.copy, params)
         log_beta1 = jnp.log(jnp.asarray(self.config.beta1_init, jnp.float32))
         return TrainState(
             params=params,
@@ -97,23 +96,25 @@ class Stage:
     # ------------------------------------------------------------------ one iteration
 
     def sample_ks(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """Per-instance k1, k2 [local_batch], each uniform on its range. Consumes `key`."""
+        """Per-instance k1, k2 [batch_size], each uniform on its range. Consumes `key`."""
         (k1_lo, k1_hi), (k2_lo, k2_hi) = self.config.ks
-        b = self.local_batch
+        b = self.config.batch_size
         a, c = jax.random.split(key)
         k1 = jax.random.randint(a, (b,), k1_lo, k1_hi + 1, jnp.int32)
         k2 = jax.random.randint(c, (b,), k2_lo, k2_hi + 1, jnp.int32)
         return k1, k2
 
     def collect(self, params: Params, key: jax.Array):
-        """This device's batch of fresh episodes played by the sampling policy. Consumes
-        `key`. Returns (initial states [b], final states [b], trajectory [b, T]), b =
-        `local_batch`."""
+        """A batch of fresh episodes played by the sampling policy. Consumes `key`.
+        Returns (initial states [B], final states [B], trajectory [B, T]), B =
+        `batch_size`; with `num_devices` > 1 every per-episode array is split over
+        `mesh()` along B (each device plays `config.device_batch_size` of them)."""
         env, stage2 = self.env, self.config.stage != "expert"
         k_reset, k_ks, k_roll = jax.random.split(key, 3)
-        k1, k2 = self.sample_ks(k_ks)
-        keys = jax.random.split(k_reset, self.local_batch)
-        states, timesteps = jax.vmap(env.reset)(keys, k1, k2)
+        mesh = self.mesh() if self.config.num_devices > 1 else None
+        k1, k2 = parallel.constrain_batch(self.sample_ks(k_ks), mesh)
+        keys = parallel.constrain_batch(jax.random.split(k_reset, self.config.batch_size), mesh)
+        states, timesteps = parallel.constrain_batch(jax.vmap(env.reset)(keys, k1, k2), mesh)
         policy = ModelPolicy(self.model, params, view="po", record_logits=False)
         final, _, traj = rollout(
             env,
@@ -133,8 +134,9 @@ class Stage:
             raise ValueError("stage 'macopo' needs the expert's model (Stage.create(..., expert))")
         full = traj.full_observation
         expert_logits, _ = self.expert.apply_batch(
-            expert_params, instances, full, traj.valid, remat=False
-        )
+            expert_params, instances, full, traj.valid, remat=False,
+            shards=self.config.num_devices,
+        )  # fmt: skip
         return losses.renormalised_expert(
             expert_logits,
             full.customer_nodes,
@@ -150,8 +152,9 @@ class Stage:
         valid, obs = traj.valid, traj.observation
         critic_obs = None if cfg.stage == "expert" else traj.full_observation
         logits, values = self.model.apply_batch(
-            params, instances, obs, valid, critic_observations=critic_obs
-        )
+            params, instances, obs, valid, critic_observations=critic_obs,
+            shards=cfg.num_devices,
+        )  # fmt: skip
         returns = losses.reward_to_go(traj.reward, valid, cfg.discount)
         adv = losses.advantages(returns, cfg.return_scale * values, valid)
         if cfg.normalize_advantages:
@@ -170,8 +173,8 @@ class Stage:
         return loss, metrics
 
     def gradients(self, params, log_beta1, expert_params, key):
-        """The loss's gradient on one fresh batch of this device's `local_batch`
-        episodes: (grads, metrics). Consumes `key`."""
+        """The loss's gradient on one fresh batch of `batch_size` episodes: (grads,
+        metrics). Consumes `key`."""
         states, final, traj = self.collect(params, key)
         instances = states.instance
         macopo = self.config.stage == "macopo"
@@ -187,20 +190,13 @@ class Stage:
         return grads, metrics
 
     def update(self, state: TrainState, expert_params: Params | None = None):
-        """One training iteration: (new state, metrics of the batch). With
-        `num_devices` > 1 this runs on every device of `mesh()` (inside `run_chunk`'s
-        `shard_map`): each device plays its own `local_batch` episodes (its key folded
-        with its index) and the gradients and metrics are averaged over the devices once
-        (`reduce_over_devices`), so every device applies the same update to the same
-        parameters."""
-        cfg = self.config
+        """One training iteration: (new state, metrics of the batch). The same program
+        for any `num_devices`: the episodes are split over the devices (`collect`), the
+        parameters replicated, and XLA reduces the loss's means and the gradient over
+        the whole batch, so every device applies the one global update."""
         key = jax.random.wrap_key_data(state.key)
         key, k_collect = jax.random.split(key)
-        if cfg.num_devices > 1:
-            k_collect = jax.random.fold_in(k_collect, jax.lax.axis_index(AXIS))
         grads, metrics = self.gradients(state.params, state.log_beta1, expert_params, k_collect)
-        if cfg.num_devices > 1:
-            grads, metrics = reduce_over_devices(grads, metrics)
         return self.apply_gradients(state, grads, metrics, key)
 
     def apply_gradients(self, state: TrainState, grads, metrics, key):
@@ -232,62 +228,34 @@ class Stage:
 
     def run_chunk(self, state: TrainState, expert_params: Params | None, length: int):
         """`length` iterations as one `lax.scan`: (state, metrics [length, ...]). Jit it
-        with `length` static. With `num_devices` > 1 the scan runs data-parallel under
-        `shard_map` on `mesh()`: state and expert replicated, the batch split."""
+        with `length` static (`jit_chunk` does, with the shardings and donation)."""
+        return jax.lax.scan(lambda s, _: self.update(s, expert_params), state, None, length)
 
-        def scan(state, expert_params):
-            return jax.lax.scan(lambda s, _: self.update(s, expert_params), state, None, length)
-
-        if self.config.num_devices == 1:
-            return scan(state, expert_params)
-        # check_vma=False: gradients of the replicated parameters stay per device (no
-        # implicit sum over devices); `reduce_over_devices` averages them exactly once.
-        return jax.shard_map(
-            scan, mesh=self.mesh(), in_specs=(P(), P()), out_specs=(P(), P()), check_vma=False
-        )(state, expert_params)
+    def jit_chunk(self, donate: bool = True):
+        """`run_chunk` jitted: `chunk(state, expert_params, length)`. With `num_devices`
+        > 1 its inputs and outputs are replicated on `mesh()` (the batch is split
+        inside, `collect`). With `donate` the input state's buffers are reused for the
+        output state (parameters and optimiser states are updated in place, never
+        copied per chunk): the caller must not use the state it passed in again."""
+        kw: dict[str, Any] = {"static_argnums": 2}
+        if donate:
+            kw["donate_argnums"] = 0
+        if self.config.num_devices > 1:
+            rep = parallel.replicated(self.mesh())
+            kw |= {"in_shardings": (rep, rep), "out_shardings": rep}
+        return jax.jit(self.run_chunk, **kw)
 
     # ------------------------------------------------------------------ devices
 
-    @property
-    def local_batch(self) -> int:
-        """Episodes per device and iteration: batch_size / num_devices."""
-        return self.config.batch_size // self.config.num_devices
-
     def mesh(self) -> Mesh:
-        """The 1-D mesh (axis `AXIS`) of the first `num_devices` local devices."""
-        check_device_count(self.config.num_devices)
-        return Mesh(np.asarray(jax.local_devices()[: self.config.num_devices]), (AXIS,))
+        """The 1-D data-parallel mesh of the first `num_devices` devices."""
+        return parallel.make_mesh(self.config.num_devices)
 
     def replicate(self, tree):
-        """`tree` placed on every device of `mesh()` (unchanged with one device)."""
+        """`tree` placed whole on every device of `mesh()` (unchanged with one device)."""
         if self.config.num_devices == 1:
             return tree
-        return jax.device_put(tree, NamedSharding(self.mesh(), P()))
-
-
-def reduce_over_devices(grads, metrics):
-    """Means over the devices of `AXIS` (the longest episode: its max), inside
-    `shard_map`. Each device's gradient is of its own mean loss, so their mean is the
-    gradient of the mean of the per-device losses."""
-    grads = jax.lax.pmean(grads, AXIS)
-    metrics = {
-        k: jax.lax.pmax(v, AXIS) if k == "max_decisions" else jax.lax.pmean(v, AXIS)
-        for k, v in metrics.items()
-    }
-    return grads, metrics
-
-
-def check_device_count(wanted: int) -> None:
-    """`ValueError` unless this process has at least `wanted` local devices."""
-    available = jax.local_device_count()
-    if wanted <= available:
-        return
-    raise ValueError(
-        f"num_devices must be <= the {available} local device(s); got {wanted} (on CPU, "
-        f"split the host into {wanted} devices before jax starts: XLA_FLAGS=--xla_force_"
-        f"host_platform_device_count={wanted}, or jax.config.update('jax_num_cpu_devices', "
-        f"{wanted}) right after `import jax`; the jaxvrp command does this itself)"
-    )
+        return parallel.put_replicated(tree, self.mesh())
 
 
 def episode_metrics(final, traj) -> dict[str, jax.Array]:

@@ -1,0 +1,163 @@
+"""Every benchmark of the project in one call, for a GPU machine lent for a short time:
+environment, policy, training (all three stages, the default and the cpu model), the
+largest batch that fits, and the full k-sweep, one after the other, each in its own
+process under its own time limit (one that fails or runs out of time is recorded and the
+next one runs). Results: each benchmark's JSON and table under `--out`, plus
+`summary.json` and `summary.md` (the headline figures, the card, the wall time of each
+part). Meant to finish inside 8 minutes on one GPU; `--reduced` runs the same parts at
+small sizes (a CPU check of the script in a few minutes).
+
+    python benchmarks/gpu.py                   # on the GPU machine: results/gpu/
+    python benchmarks/gpu.py --reduced         # the same on CPU, small sizes
+    bash benchmarks/gpu.sh                     # the same as the first line
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from common import RESULTS, machine_info, markdown_table  # noqa: E402
+
+TRAINED = str(HERE.parent / "jaxvrp" / "policies" / "cpu-expert")
+
+
+def parts(reduced: bool, out: Path) -> list[tuple[str, list[str], float]]:
+    """(name, command, seconds allowed) of every part, in order."""
+    py = sys.executable
+    o = ["--out", str(out)]
+    if reduced:
+        return [
+            ("env", [py, f"{HERE}/env_throughput.py", "--setups", "2-threads", "--quick",
+                     "--batch", "128", *o], 240),
+            ("policy", [py, f"{HERE}/policy_throughput.py", "--quick", "--widths", "small",
+                        "--train-widths", "small", "--repeats", "2", *o], 300),
+            ("train", [py, f"{HERE}/train_throughput.py", "--setups", "2-threads", "--no-anchor",
+                       "--models", "cpu", "--batch", "128", "--repeats", "1", "--trained",
+                       TRAINED, *o], 300),
+            ("largest_batch", [py, f"{HERE}/largest_batch.py", "--model", "cpu", "--stages",
+                               "macopo", "--probe", "64", "256", "--no-verify", *o], 240),
+            ("k_sweep", [py, f"{HERE}/k_sweep.py", "--run", "cpu-macopo-k2", "--expert",
+                         "cpu-expert", "--instances", "64", "--sizes", "50",
+                         "--hindsight-time", "0", *o], 240),
+        ]  # fmt: skip
+    return [
+        ("env", [py, f"{HERE}/env_throughput.py", "--setups", "2-threads", "--repeats", "5", *o],
+         60),
+        ("policy", [py, f"{HERE}/policy_throughput.py", "--widths", "default", "small",
+                    "--train-widths", "default", "--train-batch-transformer", "512",
+                    "--repeats", "3", "--budget-s", "2", *o], 90),
+        ("train", [py, f"{HERE}/train_throughput.py", "--setups", "2-threads", "--no-anchor",
+                   "--models", "default", "cpu", "--repeats", "3", "--trained", TRAINED, *o],
+         150),
+        ("largest_batch", [py, f"{HERE}/largest_batch.py", "--model", "default", "--stages",
+                           "expert", "macopo", *o], 90),
+        ("k_sweep", [py, f"{HERE}/k_sweep.py", "--run", "cpu-macopo-k2", "--expert",
+                     "cpu-expert", "--instances", "1000", "--sizes", "50", "100",
+                     "--hindsight-time", "0", *o], 90),
+    ]  # fmt: skip
+
+
+def run_part(name: str, cmd: list[str], limit: float, out: Path) -> dict:
+    print(f"[gpu] {name} (at most {limit:.0f} s): {' '.join(cmd[1:])}", flush=True)
+    log = out / f"{name}.log"
+    t0 = time.perf_counter()
+    with open(log, "w") as f:
+        try:
+            proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, timeout=limit)
+            status = "ok" if proc.returncode == 0 else f"failed (exit {proc.returncode})"
+        except subprocess.TimeoutExpired:
+            status = f"timed out after {limit:.0f} s"
+    wall = time.perf_counter() - t0
+    print(f"[gpu] {name}: {status}, {wall:.0f} s", flush=True)
+    return {"part": name, "status": status, "wall_s": wall, "log": log.name}
+
+
+def _load(out: Path, name: str) -> dict | None:
+    try:
+        return json.loads((out / f"{name}.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def headlines(out: Path, fresh: set[str]) -> list[list]:
+    """[part, figure, value] rows from the JSON the parts wrote in this call."""
+    rows: list[list] = []
+    env = _load(out, "env_throughput") if "env" in fresh else None
+    for r in (env or {}).get("rows", []):
+        rows.append(["env", f"step N={r['N']} {r['view']}, inst-steps/s",
+                     r.get("step_instance_steps_per_s")])  # fmt: skip
+        rows.append(["env", f"rollout N={r['N']} {r['view']}, inst-steps/s",
+                     r.get("rollout_instance_steps_per_s")])  # fmt: skip
+    pol = _load(out, "policy_throughput") if "policy" in fresh else None
+    for r in (pol or {}).get("forward", []) if isinstance(pol, dict) else []:
+        if isinstance(r, dict) and "decisions_per_s" in r:
+            label = " ".join(str(r.get(k, "")) for k in ("variant", "width", "view", "mode"))
+            rows.append(["policy", f"forward {label.strip()}, decisions/s", r["decisions_per_s"]])
+    train = _load(out, "train_throughput") if "train" in fresh else None
+    for r in ((train or {}).get("jaxvrp") or {}).get("rows", []):
+        rows.append(["train", f"{r['model']} ({r['variant']}) {r['stage']}, batch {r['batch']}, "
+                     "instances/s", r["instances_per_s"]])  # fmt: skip
+    big = _load(out, "largest_batch") if "largest_batch" in fresh else None
+    for r in (big or {}).get("rows", []):
+        how = "ran" if r.get("verified_by_running") else "memory analysis"
+        rows.append(["largest_batch", f"{r['model']} {r['stage']} ({how})", r["largest_batch"]])
+    ks = _load(out, "k_sweep") if "k_sweep" in fresh else None
+    if ks:
+        rows.append(["k_sweep", f"whole sweep, sizes {ks['sizes']}, {ks['instances']} "
+                     "instances, s", ks["sweep_s"]])  # fmt: skip
+        rows.append(["k_sweep", "policy + expert (compile + run), s", ks["policy_and_expert_s"]])
+    return rows
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--reduced", action="store_true", help="small sizes (a CPU check)")
+    p.add_argument("--out", type=Path, default=None, help="default: results/gpu (or gpu-reduced)")
+    p.add_argument("--only", nargs="+", help="run only these parts")
+    args = p.parse_args()
+    out = args.out or RESULTS / ("gpu-reduced" if args.reduced else "gpu")
+    out.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(out / "xla-cache"))
+    t0 = time.perf_counter()
+    done = []
+    for name, cmd, limit in parts(args.reduced, out):
+        if args.only and name not in args.only:
+            continue
+        done.append(run_part(name, cmd, limit, out))
+    facts = machine_info()
+    fresh = {d["part"] for d in done if d["status"] == "ok"}
+    figures = headlines(out, fresh)
+    total = time.perf_counter() - t0
+    text = "\n".join([
+        f"# One-shot benchmark run ({'reduced' if args.reduced else 'full'} sizes)",
+        "",
+        f"Device: {', '.join(facts['devices'])} ({facts['backend']}); host {facts['cpu']}, "
+        f"{facts['cpu_count']} cores; jax {facts['jax']}. Total {total:.0f} s.",
+        "",
+        markdown_table(["part", "status", "wall s", "log"],
+                       [[d["part"], d["status"], d["wall_s"], d["log"]] for d in done]),
+        "",
+        markdown_table(["part", "figure", "value"], figures),
+        "",
+        "Each part's own JSON and table (env_throughput, policy_throughput, train_throughput, "
+        "largest_batch, k_sweep) are beside this file.",
+    ])  # fmt: skip
+    (out / "summary.json").write_text(
+        json.dumps(
+            {"machine": facts, "parts": done, "figures": figures, "total_s": total}, indent=2
+        )
+    )
+    (out / "summary.md").write_text(text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

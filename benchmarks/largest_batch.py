@@ -1,0 +1,184 @@
+"""The largest training batch that fits on the device this runs on, per stage.
+
+For each stage, the training chunk the trainer runs (`Stage.jit_chunk`: one iteration,
+the state donated) is compiled at two batch sizes; XLA's memory analysis of each
+compiled program gives its peak (arguments + outputs - aliased donations + temporaries),
+which is affine in the batch, so the two points give the largest batch under the
+device's memory (a GPU's `bytes_limit`, less `--headroom`; on CPU the host's available
+memory). That batch (rounded down to a multiple of 64) is compiled to check the
+prediction, and with `--verify` (the default on a GPU) one iteration is run at it: an
+out-of-memory error halves the step to the last batch that ran.
+
+    python benchmarks/largest_batch.py [--stages expert macopo mapg] [--model default|cpu]
+
+Writes largest_batch.json and largest_batch.md (under results/ by default).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import RESULTS, machine_info, markdown_table, write_results
+
+N, M, PO_K2 = 50, 10, 20
+
+
+def _log(msg: str) -> None:
+    print(f"[largest_batch] {msg}", file=sys.stderr, flush=True)
+
+
+def device_memory() -> tuple[int, str]:
+    """(bytes the program may use, where the figure comes from)."""
+    import jax
+
+    dev = jax.devices()[0]
+    stats = dev.memory_stats() if hasattr(dev, "memory_stats") else None
+    if stats and "bytes_limit" in stats:
+        return int(stats["bytes_limit"]), f"{dev.device_kind} bytes_limit"
+    for line in Path("/proc/meminfo").read_text().splitlines():
+        if line.startswith("MemAvailable"):
+            return int(line.split()[1]) * 1024, "host MemAvailable"
+    raise RuntimeError("no memory figure for this device")
+
+
+def build(stage_name: str, model_name: str, batch: int):
+    """(stage, state, expert params) of a fresh run at `batch`."""
+    import jax
+
+    from jaxvrp import ModelConfig
+    from jaxvrp.train import TrainConfig
+    from jaxvrp.train.stages import Stage
+
+    def config(stage):
+        base = TrainConfig.preset("cpu" if model_name == "cpu" else "paper", stage)
+        model = base.model if model_name == "cpu" else ModelConfig()
+        k2 = None if stage == "expert" else (PO_K2, PO_K2)
+        return TrainConfig(**{**base.__dict__, "model": model, "batch_size": batch, "k2_range": k2})
+
+    expert = Stage.create(config("expert"))
+    stage = Stage.create(config(stage_name), expert.model)
+    state = stage.init(jax.random.key(0))
+    expert_params = expert.model.init(jax.random.key(1)) if stage_name == "macopo" else None
+    return stage, state, expert_params
+
+
+def peak_bytes(stage_name: str, model_name: str, batch: int):
+    """(peak bytes of the compiled training chunk at `batch`, its memory analysis,
+    compile seconds, the compiled chunk and its inputs)."""
+    stage, state, expert_params = build(stage_name, model_name, batch)
+    t0 = time.perf_counter()
+    compiled = stage.jit_chunk(donate=True).lower(state, expert_params, 1).compile()
+    seconds = time.perf_counter() - t0
+    m = compiled.memory_analysis()
+    parts = {
+        k: int(getattr(m, k, 0) or 0)
+        for k in ("argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes",
+                  "temp_size_in_bytes", "generated_code_size_in_bytes")
+    }  # fmt: skip
+    peak = (
+        parts["argument_size_in_bytes"] + parts["output_size_in_bytes"]
+        - parts["alias_size_in_bytes"] + parts["temp_size_in_bytes"]
+    )  # fmt: skip
+    return peak, parts, seconds, (compiled, state, expert_params)
+
+
+def runs(call) -> bool:
+    """Whether one iteration runs (False on an out-of-memory error)."""
+    import jax
+
+    compiled, state, expert_params = call
+    try:
+        jax.block_until_ready(compiled(state, expert_params))
+        return True
+    except Exception as e:  # XlaRuntimeError: RESOURCE_EXHAUSTED
+        if "RESOURCE_EXHAUSTED" in str(e) or "out of memory" in str(e).lower():
+            return False
+        raise
+
+
+def measure(stage_name: str, args, limit: int) -> dict:
+    lo, hi = args.probe
+    p_lo, _, c_lo, _ = peak_bytes(stage_name, args.model, lo)
+    p_hi, parts_hi, c_hi, _ = peak_bytes(stage_name, args.model, hi)
+    per_instance = (p_hi - p_lo) / (hi - lo)
+    fixed = p_lo - per_instance * lo
+    budget = limit * (1 - args.headroom)
+    predicted = int((budget - fixed) / per_instance) // 64 * 64
+    predicted = max(64, min(predicted, args.max_batch))
+    peak, _, c_pred, call = peak_bytes(stage_name, args.model, predicted)
+    row = {
+        "stage": stage_name,
+        "model": args.model,
+        "probe_batches": [lo, hi],
+        "probe_peak_bytes": [p_lo, p_hi],
+        "bytes_per_instance": per_instance,
+        "fixed_bytes": fixed,
+        "largest_batch": predicted,
+        "peak_bytes_at_largest": peak,
+        "fits_by_analysis": peak <= budget,
+        "memory_parts_at_probe_hi": parts_hi,
+        "compile_s": [c_lo, c_hi, c_pred],
+        "verified_by_running": None,
+        "capped_by_max_batch": predicted == args.max_batch,
+    }
+    if args.verify:
+        batch = predicted
+        while batch >= 64 and not runs(call):
+            _log(f"{stage_name}: batch {batch} ran out of memory; trying {batch // 2}")
+            batch //= 2
+            call = peak_bytes(stage_name, args.model, batch)[3]
+        row["largest_batch"] = batch
+        row["verified_by_running"] = True
+    _log(
+        f"{stage_name}: {per_instance / 2**20:.2f} MiB per instance, largest batch "
+        f"{row['largest_batch']:,} ({peak / 2**30:.2f} GiB of {limit / 2**30:.1f} GiB)"
+    )
+    return row
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--stages", nargs="+", default=["expert", "macopo", "mapg"])
+    p.add_argument("--model", default="default", choices=["default", "cpu"])
+    p.add_argument("--probe", nargs=2, type=int, default=[256, 1024], metavar=("B1", "B2"))
+    p.add_argument("--headroom", type=float, default=0.05, help="share of memory left free")
+    p.add_argument("--max-batch", type=int, default=1 << 20)
+    p.add_argument("--verify", action=argparse.BooleanOptionalAction, default=None,
+                   help="run one iteration at the batch found (default: on a GPU)")  # fmt: skip
+    p.add_argument("--out", type=Path, default=RESULTS)
+    args = p.parse_args()
+    import jax
+
+    if args.verify is None:
+        args.verify = jax.default_backend() != "cpu"
+    limit, source = device_memory()
+    t0 = time.perf_counter()
+    rows = [measure(s, args, limit) for s in args.stages]
+    facts = machine_info()
+    table = markdown_table(
+        ["stage", "model", "MiB / instance", "largest batch", "peak GiB there", "checked"],
+        [
+            [r["stage"], r["model"], r["bytes_per_instance"] / 2**20, r["largest_batch"],
+             r["peak_bytes_at_largest"] / 2**30,
+             "ran one iteration" if r["verified_by_running"] else "compiled (memory analysis)"]
+            for r in rows
+        ],
+    )  # fmt: skip
+    text = (
+        f"# Largest training batch on {facts['devices'][0]} ({facts['backend']})\n\n"
+        f"N={N}, M={M}, stage 2 at k = (9, {PO_K2}); one iteration per chunk, state donated. "
+        f"Memory: {limit / 2**30:.1f} GiB ({source}), {args.headroom:.0%} left free. "
+        f"{facts['cpu']}, jax {facts['jax']}. {time.perf_counter() - t0:.0f} s in all.\n\n" + table
+    )
+    payload = {"machine": facts, "memory_bytes": limit, "memory_source": source, "rows": rows}
+    path = write_results("largest_batch", payload, text, args.out)
+    print(text)
+    print(f"\nwrote {path} and {path.with_suffix('.md')}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Example SLURM job: stage 2 (MACOPO) of the paper preset over 2 nodes x 4 GPUs, one
+# process per GPU. jax.distributed finds the coordinator, the process count and each
+# process's id from SLURM's variables (`--distributed`); every process runs the same
+# command and holds its own GPU's share of the batch; only process 0 writes the run
+# directory (config, metrics, TensorBoard, the progress bar), and checkpoints go through
+# orbax's multi-host save. --out must be on a file system every node sees.
+#
+#   sbatch scripts/slurm_train.sh
+#
+#SBATCH --job-name=jaxvrp-macopo
+#SBATCH --nodes=2
+#SBATCH --ntasks-per-node=4
+#SBATCH --gpus-per-task=1
+#SBATCH --cpus-per-task=8
+#SBATCH --time=24:00:00
+#SBATCH --output=jaxvrp-%j.log
+set -euo pipefail
+
+RUN=${RUN:-$PWD/runs/macopo-paper}
+EXPERT=${EXPERT:-$PWD/runs/expert-paper}
+
+# 8 devices x 64 episodes = the paper's batch of 512; --resume continues a run that a
+# previous job left (or starts one).
+RESUME=()
+[[ -f "$RUN/config.json" ]] && RESUME=(--resume)
+srun jaxvrp train --stage macopo --preset paper --expert "$EXPERT" --out "$RUN" \
+  --distributed --per-device-batch 64 --no-progress "${RESUME[@]}"
