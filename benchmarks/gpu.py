@@ -1,11 +1,13 @@
 """Every benchmark of the project in one call, for a GPU machine lent for a short time:
-environment, policy, training (all three stages, the default and the cpu model), the
-largest batch that fits, and the full k-sweep, one after the other, each in its own
-process under its own time limit (one that fails or runs out of time is recorded and the
-next one runs). Results: each benchmark's JSON and table under `--out`, plus
-`summary.json` and `summary.md` (the headline figures, the card, the wall time of each
-part). Meant to finish inside 8 minutes on one GPU; `--reduced` runs the same parts at
-small sizes (a CPU check of the script in a few minutes).
+environment, policy, training (all three stages; the default model, or the cpu model
+with `--reduced`), the largest batch that fits, and the k-sweep of one policy with its
+expert (every view, N = 50 and 100, 1,000 instances; no heuristics), one after the
+other, each in its own process group under its own time limit (one that fails or runs
+out of time is recorded, its processes killed, and the next one runs). Results: each
+benchmark's JSON and table under `--out`, plus `summary.json` and `summary.md` (the
+headline figures, the card, the wall time of each part). The limits add up to 7.5
+minutes on one GPU; `--reduced` runs the same parts at small sizes (a CPU check of the
+script in a few minutes).
 
     python benchmarks/gpu.py                   # on the GPU machine: results/gpu/
     python benchmarks/gpu.py --reduced         # the same on CPU, small sizes
@@ -17,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -43,25 +46,25 @@ def parts(reduced: bool, out: Path) -> list[tuple[str, list[str], float]]:
                        "--models", "cpu", "--batch", "128", "--repeats", "1", "--trained",
                        TRAINED, *o], 300),
             ("largest_batch", [py, f"{HERE}/largest_batch.py", "--model", "cpu", "--stages",
-                               "macopo", "--probe", "64", "256", "--no-verify", *o], 240),
+                               "macopo", "--probe", "64", "256", "--max-steps", "1",
+                               "--no-verify", *o], 240),
             ("k_sweep", [py, f"{HERE}/k_sweep.py", "--run", "cpu-macopo-k2", "--expert",
                          "cpu-expert", "--instances", "64", "--sizes", "50",
-                         "--hindsight-time", "0", *o], 240),
+                         "--hindsight-time", "0", "--no-baselines", *o], 240),
         ]  # fmt: skip
     return [
         ("env", [py, f"{HERE}/env_throughput.py", "--setups", "2-threads", "--repeats", "5", *o],
-         60),
-        ("policy", [py, f"{HERE}/policy_throughput.py", "--widths", "default", "small",
-                    "--train-widths", "default", "--train-batch-transformer", "512",
-                    "--repeats", "3", "--budget-s", "2", *o], 90),
+         45),
+        ("policy", [py, f"{HERE}/policy_throughput.py", "--widths", "default", "--train-widths",
+                    "default", "--train-batch-transformer", "512", "--repeats", "3",
+                    "--budget-s", "2", *o], 75),
         ("train", [py, f"{HERE}/train_throughput.py", "--setups", "2-threads", "--no-anchor",
-                   "--models", "default", "cpu", "--repeats", "3", "--trained", TRAINED, *o],
-         150),
+                   "--models", "default", "--repeats", "3", *o], 150),
         ("largest_batch", [py, f"{HERE}/largest_batch.py", "--model", "default", "--stages",
-                           "expert", "macopo", *o], 90),
+                           "macopo", "--max-steps", "2", *o], 80),
         ("k_sweep", [py, f"{HERE}/k_sweep.py", "--run", "cpu-macopo-k2", "--expert",
                      "cpu-expert", "--instances", "1000", "--sizes", "50", "100",
-                     "--hindsight-time", "0", *o], 90),
+                     "--hindsight-time", "0", "--no-baselines", *o], 100),
     ]  # fmt: skip
 
 
@@ -70,10 +73,15 @@ def run_part(name: str, cmd: list[str], limit: float, out: Path) -> dict:
     log = out / f"{name}.log"
     t0 = time.perf_counter()
     with open(log, "w") as f:
+        # Its own process group, so a part out of time goes with the workers it started
+        # (which would otherwise keep the GPU's memory).
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
         try:
-            proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, timeout=limit)
-            status = "ok" if proc.returncode == 0 else f"failed (exit {proc.returncode})"
+            code = proc.wait(timeout=limit)
+            status = "ok" if code == 0 else f"failed (exit {code})"
         except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
             status = f"timed out after {limit:.0f} s"
     wall = time.perf_counter() - t0
     print(f"[gpu] {name}: {status}, {wall:.0f} s", flush=True)
@@ -97,10 +105,16 @@ def headlines(out: Path, fresh: set[str]) -> list[list]:
         rows.append(["env", f"rollout N={r['N']} {r['view']}, inst-steps/s",
                      r.get("rollout_instance_steps_per_s")])  # fmt: skip
     pol = _load(out, "policy_throughput") if "policy" in fresh else None
-    for r in (pol or {}).get("forward", []) if isinstance(pol, dict) else []:
-        if isinstance(r, dict) and "decisions_per_s" in r:
-            label = " ".join(str(r.get(k, "")) for k in ("variant", "width", "view", "mode"))
-            rows.append(["policy", f"forward {label.strip()}, decisions/s", r["decisions_per_s"]])
+    for part in ((pol or {}).get("setups") or {}).values():
+        for r in part.get("forward", []):
+            label = f"{r['variant']} {r['width']} {r['mode']} {r['view']}, {r['rate_unit']}s/s"
+            rows.append(["policy", f"forward {label} (batch {r['batch']})", r["decisions_per_s"]])
+        for r in part.get("training", []):
+            for stage in ("stage1", "stage2"):
+                if f"{stage}_instances_per_s_with_rollout" in r:
+                    rows.append(["policy", f"{r['variant']} {r['width']} {stage} rollout + "
+                                 f"fwd/bwd, batch {r['batch']}, instances/s",
+                                 r[f"{stage}_instances_per_s_with_rollout"]])  # fmt: skip
     train = _load(out, "train_throughput") if "train" in fresh else None
     for r in ((train or {}).get("jaxvrp") or {}).get("rows", []):
         rows.append(["train", f"{r['model']} ({r['variant']}) {r['stage']}, batch {r['batch']}, "

@@ -6,12 +6,13 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
-if ! "$PY" -c "import jaxvrp" 2>/dev/null; then
-  if command -v nvidia-smi >/dev/null 2>&1; then
-    "$PY" -m pip install -q -e ".[cuda]" || "$PY" -m pip install -q -e . "jax[cuda12]"
-  else
-    "$PY" -m pip install -q -e .
+if command -v nvidia-smi >/dev/null 2>&1; then
+  # A CPU-only jax on a GPU host would benchmark the CPU: install CUDA jax then.
+  if ! "$PY" -c "import jax, jaxvrp; assert jax.default_backend() == 'gpu'" 2>/dev/null; then
+    "$PY" -m pip install -q -e ".[cuda]"
   fi
+elif ! "$PY" -c "import jaxvrp" 2>/dev/null; then
+  "$PY" -m pip install -q -e .
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null || true
 exec "$PY" benchmarks/gpu.py "$@"

@@ -41,6 +41,7 @@ def main() -> None:
         default=1,
         help="devices the instances are split over (on CPU the host is split into this many)",
     )
+    p.add_argument("--no-baselines", action="store_true", help="the policy and the expert only")
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args()
 
@@ -59,6 +60,7 @@ def main() -> None:
     result = k_sweep(
         [args.run], sizes=args.sizes, num_instances=args.instances, seed=args.seed,
         expert=expert, progress=True, num_devices=args.num_devices,
+        baselines=not args.no_baselines,
     )  # fmt: skip
     sweep_s = time.perf_counter() - t0
     hindsight = []
@@ -105,7 +107,9 @@ def main() -> None:
         f"Matmul peak in this run: {peak_before:.1f} / {peak_after:.1f} GFLOP/s (before / "
         "after).",
         "",
-        f"Whole sweep (policy with the expert watching for TV, the expert, the heuristics; "
+        "Whole sweep (policy with the expert watching for TV, the expert"
+        + ("" if args.no_baselines else ", the heuristics")
+        + f"; "
         f"sizes {args.sizes}, {args.instances} instances): {sweep_s:.1f} s. "
         f"The policy and the expert alone (compile + run, all sizes): {policy_total:.1f} s "
         f"(target: under 300 s).",

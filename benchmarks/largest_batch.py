@@ -3,11 +3,11 @@
 For each stage, the training chunk the trainer runs (`Stage.jit_chunk`: one iteration,
 the state donated) is compiled at two batch sizes; XLA's memory analysis of each
 compiled program gives its peak (arguments + outputs - aliased donations + temporaries),
-which is affine in the batch, so the two points give the largest batch under the
-device's memory (a GPU's `bytes_limit`, less `--headroom`; on CPU the host's available
-memory). That batch (rounded down to a multiple of 64) is compiled to check the
-prediction, and with `--verify` (the default on a GPU) one iteration is run at it: an
-out-of-memory error halves the step to the last batch that ran.
+nearly affine in the batch, and secant steps from the two points (each a compile)
+find the largest batch (a multiple of 64) whose peak fits the device's memory (a GPU's
+`bytes_limit`, less `--headroom`; on CPU the host's available memory). With `--verify`
+(the default on a GPU) one iteration is run at it: an out-of-memory error halves the
+batch until one runs.
 
     python benchmarks/largest_batch.py [--stages expert macopo mapg] [--model default|cpu]
 
@@ -101,41 +101,55 @@ def runs(call) -> bool:
 
 
 def measure(stage_name: str, args, limit: int) -> dict:
-    lo, hi = args.probe
-    p_lo, _, c_lo, _ = peak_bytes(stage_name, args.model, lo)
-    p_hi, parts_hi, c_hi, _ = peak_bytes(stage_name, args.model, hi)
-    per_instance = (p_hi - p_lo) / (hi - lo)
-    fixed = p_lo - per_instance * lo
     budget = limit * (1 - args.headroom)
-    predicted = int((budget - fixed) / per_instance) // 64 * 64
-    predicted = max(64, min(predicted, args.max_batch))
-    peak, _, c_pred, call = peak_bytes(stage_name, args.model, predicted)
+    points = []  # (batch, peak bytes)
+    for b in args.probe:
+        peak, parts, seconds, call = peak_bytes(stage_name, args.model, b)
+        points.append((b, peak, seconds))
+    per_instance = (points[1][1] - points[0][1]) / (points[1][0] - points[0][0])
+    # Secant steps on (batch, peak) towards the budget: the peak is close to affine in
+    # the batch but not exactly (XLA's buffer reuse changes with the sizes).
+    for _ in range(args.max_steps):
+        (b0, p0, _), (b1, p1, _) = points[-2], points[-1]
+        slope = (p1 - p0) / (b1 - b0) if b1 != b0 else per_instance
+        target = int(b1 + (budget - p1) / max(slope, 1.0)) // 64 * 64
+        target = max(64, min(target, args.max_batch))
+        if target in [p[0] for p in points]:
+            break
+        peak, parts, seconds, call = peak_bytes(stage_name, args.model, target)
+        points.append((target, peak, seconds))
+        if peak <= budget and (budget - peak) < args.tolerance * budget:
+            break
+    fitting = [p for p in points if p[1] <= budget]
+    best = max(fitting) if fitting else min(points)
+    if best[0] != points[-1][0]:
+        peak, parts, seconds, call = peak_bytes(stage_name, args.model, best[0])
     row = {
         "stage": stage_name,
         "model": args.model,
-        "probe_batches": [lo, hi],
-        "probe_peak_bytes": [p_lo, p_hi],
+        "points": [{"batch": b, "peak_bytes": p, "compile_s": c} for b, p, c in points],
         "bytes_per_instance": per_instance,
-        "fixed_bytes": fixed,
-        "largest_batch": predicted,
-        "peak_bytes_at_largest": peak,
-        "fits_by_analysis": peak <= budget,
-        "memory_parts_at_probe_hi": parts_hi,
-        "compile_s": [c_lo, c_hi, c_pred],
+        "largest_batch": best[0],
+        "peak_bytes_at_largest": best[1],
+        "fits_by_analysis": best[1] <= budget,
+        "memory_parts_at_largest": parts,
         "verified_by_running": None,
-        "capped_by_max_batch": predicted == args.max_batch,
+        "capped_by_max_batch": best[0] == args.max_batch,
     }
     if args.verify:
-        batch = predicted
-        while batch >= 64 and not runs(call):
+        batch = best[0]
+        while not runs(call):
+            if batch // 2 < 64:
+                raise RuntimeError(f"{stage_name}: not even batch {batch} runs on this device")
             _log(f"{stage_name}: batch {batch} ran out of memory; trying {batch // 2}")
             batch //= 2
-            call = peak_bytes(stage_name, args.model, batch)[3]
+            peak, _, _, call = peak_bytes(stage_name, args.model, batch)
+            row["peak_bytes_at_largest"] = peak
         row["largest_batch"] = batch
         row["verified_by_running"] = True
     _log(
-        f"{stage_name}: {per_instance / 2**20:.2f} MiB per instance, largest batch "
-        f"{row['largest_batch']:,} ({peak / 2**30:.2f} GiB of {limit / 2**30:.1f} GiB)"
+        f"{stage_name}: {per_instance / 2**20:.2f} MiB per instance (probes), largest batch "
+        f"{row['largest_batch']:,} ({best[1] / 2**30:.2f} GiB of {budget / 2**30:.1f} GiB)"
     )
     return row
 
@@ -147,6 +161,8 @@ def main() -> None:
     p.add_argument("--probe", nargs=2, type=int, default=[256, 1024], metavar=("B1", "B2"))
     p.add_argument("--headroom", type=float, default=0.05, help="share of memory left free")
     p.add_argument("--max-batch", type=int, default=1 << 20)
+    p.add_argument("--max-steps", type=int, default=4, help="secant steps after the probes")
+    p.add_argument("--tolerance", type=float, default=0.1, help="stop within this of the budget")
     p.add_argument("--verify", action=argparse.BooleanOptionalAction, default=None,
                    help="run one iteration at the batch found (default: on a GPU)")  # fmt: skip
     p.add_argument("--out", type=Path, default=RESULTS)
@@ -160,7 +176,8 @@ def main() -> None:
     rows = [measure(s, args, limit) for s in args.stages]
     facts = machine_info()
     table = markdown_table(
-        ["stage", "model", "MiB / instance", "largest batch", "peak GiB there", "checked"],
+        ["stage", "model", "MiB / instance (probes)", "largest batch", "peak GiB there",
+         "checked"],
         [
             [r["stage"], r["model"], r["bytes_per_instance"] / 2**20, r["largest_batch"],
              r["peak_bytes_at_largest"] / 2**30,

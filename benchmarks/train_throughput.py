@@ -227,9 +227,10 @@ def scaling_table(rows: list[dict]) -> str:
         line = [model, stage, *[by.get((model, stage, s), float("nan")) for s in setups]]
         line += [
             f"{by[(model, stage, s)] / by[(model, stage, ref)]:.2f}x"
+            if (model, stage, s) in by and (model, stage, ref) in by
+            else "-"
             for s in multi
             for ref in refs
-            if (model, stage, s) in by and (model, stage, ref) in by
         ]
         out.append(line)
     return "Scaling (same run, same global batch):\n\n" + markdown_table(headers, out)

@@ -16,8 +16,6 @@ import types
 import typing
 from pathlib import Path
 
-from jaxvrp.parallel import split_cpu_devices
-
 # Options handled by name rather than generated from the config fields.
 _SPECIAL = {"stage", "env", "model", "k1_range", "k2_range", "iterations", "seed"}
 
@@ -221,13 +219,13 @@ def _start_processes(args) -> bool:
 def _train(args) -> int:
     import jax
 
-    from jaxvrp.parallel import is_main_process
+    from jaxvrp.parallel import is_main_process, split_cpu_devices
     from jaxvrp.train.run import make_train
 
     config = config_from_args(args)
     if _start_processes(args):
         if args.num_devices is None:  # every device of every process
-            batch = None if args.per_device_batch is None else args.per_device_batch
+            batch = args.per_device_batch
             config = dataclasses.replace(
                 config,
                 num_devices=jax.device_count(),
@@ -355,9 +353,9 @@ def _evaluate(args) -> int:
         if value < lo:
             raise ValueError(f"{name} must be >= {lo}; got {value}")
     if args.num_devices > 1:
-        split_cpu_devices(args.num_devices)
-        from jaxvrp.parallel import check_device_count
+        from jaxvrp.parallel import check_device_count, split_cpu_devices
 
+        split_cpu_devices(args.num_devices)
         check_device_count(args.num_devices)
     if args.out.exists() and not args.out.is_dir():
         raise ValueError(f"--out {args.out} is a file, not a folder")

@@ -35,6 +35,8 @@ def check_device_count(wanted: int) -> None:
     """`ValueError` unless `wanted` devices can form the data-parallel mesh: at most the
     devices of all processes, and, with several processes, exactly all of them (every
     process must hold part of the batch)."""
+    if not (isinstance(wanted, int) and wanted >= 1):
+        raise ValueError(f"num_devices must be an int >= 1; got {wanted!r}")
     available = jax.device_count()
     procs = jax.process_count()
     if procs > 1 and wanted != available:
@@ -125,19 +127,13 @@ def split_cpu_devices(n: int) -> None:
     split into N devices (`jax_num_cpu_devices`, the in-process form of XLA_FLAGS=
     --xla_force_host_platform_device_count=N), unless XLA_FLAGS already sets a count or
     jax has started (then the devices are what they are, and `make_train` says if too
-    few). Each device then runs its matrix products on its own thread
-    (--xla_cpu_multi_thread_eigen=false, unless XLA_FLAGS says otherwise): on a 2-core
-    host that made two devices 1.1-1.3x faster than with XLA's shared thread pool
-    (`benchmarks/train_throughput.py`). A GPU or TPU platform is not affected."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" in flags or n <= 1:
+    few). A GPU or TPU platform is not affected."""
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "") or n <= 1:
         return
     try:
         jax.config.update("jax_num_cpu_devices", max(n, jax.config.jax_num_cpu_devices))
     except RuntimeError:  # jax's backends are already up
-        return
-    if "xla_cpu_multi_thread_eigen" not in flags:  # read when the CPU backend starts
-        os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_multi_thread_eigen=false").strip()
+        pass
 
 
 def initialize(
@@ -181,6 +177,20 @@ def initialize(
 def is_main_process() -> bool:
     """Whether this process writes the run's files (process 0; always in one process)."""
     return jax.process_index() == 0
+
+
+def raise_together(error: Exception | None, what: str) -> None:
+    """After process 0 tried `what` (`error`: what it raised, or None elsewhere and on
+    success): every process raises if process 0 failed, so none is left waiting at the
+    next collective. With one process, re-raises `error`."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        failed = bool(multihost_utils.broadcast_one_to_all(np.int32(error is not None)))
+        if failed and error is None:
+            raise RuntimeError(f"process 0 failed to {what} (its log has the error)")
+    if error is not None:
+        raise error
 
 
 def barrier(name: str) -> None:

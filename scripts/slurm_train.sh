@@ -11,7 +11,7 @@
 #SBATCH --job-name=jaxvrp-macopo
 #SBATCH --nodes=2
 #SBATCH --ntasks-per-node=4
-#SBATCH --gpus-per-task=1
+#SBATCH --gpus-per-node=4
 #SBATCH --cpus-per-task=8
 #SBATCH --time=24:00:00
 #SBATCH --output=jaxvrp-%j.log
@@ -20,9 +20,8 @@ set -euo pipefail
 RUN=${RUN:-$PWD/runs/macopo-paper}
 EXPERT=${EXPERT:-$PWD/runs/expert-paper}
 
-# 8 devices x 64 episodes = the paper's batch of 512; --resume continues a run that a
-# previous job left (or starts one).
-RESUME=()
-[[ -f "$RUN/config.json" ]] && RESUME=(--resume)
+# Every task sees the node's 4 GPUs (--gpus-per-node, not --gpus-per-task: jax gives
+# task i of a node its GPU SLURM_LOCALID). 8 devices x 64 episodes = the paper's batch
+# of 512. --resume continues the run a previous job left, or starts it.
 srun jaxvrp train --stage macopo --preset paper --expert "$EXPERT" --out "$RUN" \
-  --distributed --per-device-batch 64 --no-progress "${RESUME[@]}"
+  --distributed --per-device-batch 64 --no-progress --resume

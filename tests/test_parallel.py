@@ -9,6 +9,7 @@ model, batches of 8 episodes.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import socket
@@ -63,13 +64,18 @@ def test_a_sharded_update_equals_the_unsharded_one_at_the_same_global_batch(stag
     # (Each its own state: replicating may share the first device's buffers.)
     inputs = [(stage.init(jax.random.key(0)), expert_params) for stage in (one, two)]
     inputs[1] = two.replicate(inputs[1])
-    outputs = []
+    outputs, programs = [], []
     for stage, (old, expert) in zip((one, two), inputs, strict=True):
-        chunk = stage.jit_chunk(donate=True)
-        assert "tf.aliasing_output" in chunk.lower(old, expert, 1).as_text()
-        outputs.append(chunk(old, expert, 1))
+        lowered = stage.jit_chunk(donate=True).lower(old, expert, 1)
+        assert "tf.aliasing_output" in lowered.as_text()
+        programs.append(lowered.compile())
+        outputs.append(programs[-1](old, expert))
         assert all(x.is_deleted() for x in jax.tree.leaves((old.params, old.opt_state)))
     (new1, mm1), (new2, mm2) = outputs
+    # Each device computes its own episodes: nothing of the batch is gathered (a global
+    # sort of the episodes once made every device do the whole batch's work).
+    text = programs[1].as_text()
+    assert "all-reduce" in text and "all-gather" not in text and "all-to-all" not in text
     assert float(mm1["grad_norm"][0]) > 0.1
     for name in ("grad_norm", "reward", "served", "late", "decisions", "kl", "loss"):
         assert float(mm2[name][0]) == pytest.approx(float(mm1[name][0]), rel=1e-5), name
@@ -182,7 +188,11 @@ def test_a_two_process_run_trains_and_only_process_0_writes(stages, tmp_path):
         )
         for i in range(2)
     ]
-    logs = [p.communicate(timeout=300)[0] for p in procs]
+    try:
+        logs = [p.communicate(timeout=300)[0] for p in procs]
+    finally:  # one that failed would leave the other waiting for it
+        for p in procs:
+            p.kill()
     for p, log in zip(procs, logs, strict=True):
         assert p.returncode == 0, log[-3000:]
     assert "results in" in logs[0] and "results in" not in logs[1]
@@ -204,3 +214,8 @@ def test_a_two_process_run_trains_and_only_process_0_writes(stages, tmp_path):
     _, params, _ = load_policy(out)
     assert {d.id for x in jax.tree.leaves(params) for d in x.devices()} == {0}
     assert max_diff(params, jax.device_get(ref.params)) < 1e-5
+    # A run may go on on another device count: the two-device run resumed on one.
+    one_device = dataclasses.replace(stored, num_devices=1, iterations=3)
+    make_train(one_device).run(tmp_path / "ref", resume=True, progress=False)
+    assert [r["iteration"] for r in read_metrics(tmp_path / "ref")] == [1, 2, 3]
+    assert ckpt.read_config(tmp_path / "ref").num_devices == 1

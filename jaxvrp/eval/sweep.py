@@ -302,6 +302,7 @@ def sweep_instances(
     env = VRPTW(cfg)
     views = k_grid(cfg) if views is None else list(views)
     num = int(instances.ready.shape[0])
+    parallel.check_device_count(num_devices)
     place, place_batch = (lambda t: t), (lambda t: t)
     if num_devices > 1:
         mesh = parallel.make_mesh(num_devices)

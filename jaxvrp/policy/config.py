@@ -36,8 +36,10 @@ class ModelConfig:
       share_value: the value head shares the trunk with the policy head (the paper's
         shared-parameter loss); False gives the critic a trunk of its own.
       matmul_dtype: "float32" (default) or "bfloat16": the inputs of every matrix
-        product rounded to bfloat16, the sums accumulated and returned in float32
-        (mixed precision, for GPUs / TPUs with bf16 matrix units). Parameters,
+        product (dense layers, attention scores and read-outs, the pointer) rounded to
+        bfloat16, the sums accumulated and returned in float32 (mixed precision, for
+        GPUs / TPUs with bf16 matrix units; the `fast` variant's per-decision
+        multiply-add forms, which are not matrix products, stay float32). Parameters,
         optimiser states, layer norms, softmaxes and the logits stay float32, so a
         checkpoint loads under either setting.
     """

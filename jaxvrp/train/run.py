@@ -129,7 +129,6 @@ class Trainer:
         config_path = out / ckpt.CONFIG_FILE
         exists = config_path.exists()
         parallel.barrier("jaxvrp:checked-run-dir")
-        main = parallel.is_main_process()
         if exists:
             if not resume:
                 raise ValueError(
@@ -137,8 +136,8 @@ class Trainer:
                     "continue it, or choose another --out"
                 )
             stored = ckpt.read_config(out)
-            # The device count splits the same episodes differently: a run may go on
-            # on another count.
+            # The device count only splits the same episodes: a run may go on on
+            # another count.
             ignore = ("iterations", "num_devices")
             diff = ckpt.config_differences(stored, self.config, ignore=ignore)
             if diff:
@@ -152,24 +151,39 @@ class Trainer:
                     f"{out} has a checkpoint at iteration {step}, past the "
                     f"{self.config.iterations} iterations asked for: pass --iterations >= {step}"
                 )
-            if main and stored != self.config:
-                ckpt.write_json_atomic(config_path, self.config.to_json())
             if step is not None:
                 state = ckpt.restore_checkpoint(out, jax.eval_shape(self.init_state), step)
-                if main:
-                    _truncate_metrics(out, step)
-                parallel.barrier("jaxvrp:prepared-run-dir")
-                return state
-        elif main:
-            out.mkdir(parents=True, exist_ok=True)
-            ckpt.write_json_atomic(config_path, self.config.to_json())
-            expert = None if self.expert_dir is None else str(self.expert_dir)
-            info = ckpt.run_info(expert, self.expert_iteration)
-            ckpt.write_json_atomic(out / ckpt.RUN_FILE, json.dumps(info, indent=2))
-        if main:
-            _truncate_metrics(out, 0)
-        parallel.barrier("jaxvrp:prepared-run-dir")
+            else:
+                state = self.init_state()
+            rewrite = stored != self.config
+            self._write_once(lambda: self._resume_files(out, rewrite, step or 0))
+            return state
+        self._write_once(lambda: self._start_files(out))
         return self.init_state()
+
+    def _write_once(self, write) -> None:
+        """`write()` on process 0; every process then stops if it failed (a process
+        that raised alone would leave the others waiting)."""
+        error = None
+        if parallel.is_main_process():
+            try:
+                write()
+            except OSError as e:
+                error = e
+        parallel.raise_together(error, "write the run directory")
+
+    def _start_files(self, out: Path) -> None:
+        out.mkdir(parents=True, exist_ok=True)
+        ckpt.write_json_atomic(out / ckpt.CONFIG_FILE, self.config.to_json())
+        expert = None if self.expert_dir is None else str(self.expert_dir)
+        info = ckpt.run_info(expert, self.expert_iteration)
+        ckpt.write_json_atomic(out / ckpt.RUN_FILE, json.dumps(info, indent=2))
+        _truncate_metrics(out, 0)
+
+    def _resume_files(self, out: Path, rewrite_config: bool, step: int) -> None:
+        if rewrite_config:  # iterations extended, or another device count
+            ckpt.write_json_atomic(out / ckpt.CONFIG_FILE, self.config.to_json())
+        _truncate_metrics(out, step)
 
     def _check_same_expert(self, out: Path) -> None:
         """A resumed stage 2 must see the same expert checkpoint as before."""
