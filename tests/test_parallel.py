@@ -30,9 +30,6 @@ from jaxvrp.train.stages import Stage
 
 ENV = EnvConfig(num_customers=6, num_vehicles=3)
 MODEL = ModelConfig(variant="fast", num_layers=1, embed_dim=8, ff_dim=8, num_heads=2)
-# One xdist worker runs the module, so the stages compile once.
-pytestmark = pytest.mark.xdist_group("parallel")
-
 BASE = dict(env=ENV, model=MODEL, batch_size=8, target_divergence=0.1, k2_range=(2, 4))
 
 
@@ -48,7 +45,7 @@ def stages():
         pytest.skip("needs the two host devices of the suite's configuration (conftest)")
     expert_cfg = TrainConfig.preset("cpu", "expert", env=ENV, model=MODEL)
     expert = PolicyModel.create(MODEL, expert_cfg.stage_env)
-    expert_params = expert.init(jax.random.key(7))
+    expert_params = jax.jit(expert.init)(jax.random.key(7))
     one = Stage.create(TrainConfig.preset("cpu", "macopo", **BASE), expert)
     two = Stage.create(TrainConfig.preset("cpu", "macopo", num_devices=2, **BASE), expert)
     return one, two, expert_params
@@ -62,7 +59,7 @@ def test_a_sharded_update_equals_the_unsharded_one_at_the_same_global_batch(stag
     # The trainer's chunk donates its state: parameters and optimiser states are updated
     # in place (the lowered module aliases them to the outputs; the inputs are gone).
     # (Each its own state: replicating may share the first device's buffers.)
-    inputs = [(stage.init(jax.random.key(0)), expert_params) for stage in (one, two)]
+    inputs = [(jax.jit(stage.init)(jax.random.key(0)), expert_params) for stage in (one, two)]
     inputs[1] = two.replicate(inputs[1])
     outputs, programs = [], []
     for stage, (old, expert) in zip((one, two), inputs, strict=True):
@@ -111,7 +108,7 @@ def test_a_sharded_sweep_equals_the_unsharded_one_exactly(stages):
     instances = fixed_instances(cfg, 5, seed=11)
     env = VRPTW(cfg)
     model = PolicyModel.create(MODEL, env.config)
-    policy = LoadedPolicy("po", model, one.init(jax.random.key(1)).params, "macopo")
+    policy = LoadedPolicy("po", model, jax.jit(model.init)(jax.random.key(1)), "macopo")
     expert = LoadedPolicy("FO expert", model, expert_params, "expert")
     views = k_grid(cfg, [2, 6])
     kw = dict(views=views, seed=5, progress=False)
@@ -133,21 +130,24 @@ def test_bfloat16_products_keep_float32_parameters_and_close_logits():
     fp32 = PolicyModel.create(MODEL, env.config)
     bf16_config = ModelConfig(**{**MODEL.__dict__, "matmul_dtype": "bfloat16"})
     bf16 = PolicyModel.create(bf16_config, env.config)
-    params = fp32.init(jax.random.key(2))
-    chex.assert_trees_all_equal_shapes_and_dtypes(params, bf16.init(jax.random.key(2)))
-    _, ts = env.reset(jax.random.key(4), 2, 6)
+    params = jax.jit(fp32.init)(jax.random.key(2))
+    shapes = jax.eval_shape(bf16.init, jax.random.key(2))
+    chex.assert_trees_all_equal_shapes_and_dtypes(params, shapes)
+    _, ts = jax.jit(env.reset)(jax.random.key(4), 2, 6)
     obs = ts.observation
     l32, v32 = jax.jit(fp32.apply)(params, obs)
-    l16, v16 = jax.jit(bf16.apply)(params, obs)
+
+    def bf16_and_grad(p):  # one program: the outputs and a gradient through them
+        loss = lambda p: jnp.sum(jnp.where(obs.action_mask, bf16.apply(p, obs)[0], 0.0))  # noqa: E731
+        return bf16.apply(p, obs), jax.grad(loss)(p)
+
+    (l16, v16), grads = jax.jit(bf16_and_grad)(params)
     assert l16.dtype == jnp.float32 and v16.dtype == jnp.float32
     mask = obs.action_mask
     np.testing.assert_array_equal(l16[~mask], jnp.finfo(jnp.float32).min)
     assert float(jnp.max(jnp.abs(l16 - l32)[mask])) < 0.1
     assert abs(float(v16 - v32)) < 0.1 * (1 + abs(float(v32)))
     assert float(jnp.max(jnp.abs(l16 - l32)[mask])) > 0  # the products did change
-    grads = jax.jit(jax.grad(lambda p: jnp.sum(jnp.where(mask, bf16.apply(p, obs)[0], 0.0))))(
-        params
-    )
     for g in jax.tree.leaves(grads):
         assert g.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(g)))
     with pytest.raises(ValueError, match=r"ModelConfig\.matmul_dtype"):
