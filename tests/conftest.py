@@ -13,7 +13,7 @@ import jax
 # Two host CPU devices in every worker (data-parallel tests, `test_parallel.py`): jax's
 # CPU platform is split before any test starts it; single-device code runs on the
 # first, with the host's threads as before. GPU / TPU platforms are not affected.
-jax.config.update("jax_num_cpu_devices", 2)
+jax.config.update("jax_num_cpu_devices", int(os.environ.get("JAXVRP_TEST_CPU_DEVICES", "2")))
 
 import jax.numpy as jnp  # noqa: E402
 import pytest  # noqa: E402

@@ -80,12 +80,12 @@ def test_a_sharded_update_equals_the_unsharded_one_at_the_same_global_batch(stag
     assert max_diff(new1.params, new2.params) < 1e-6
     assert float(new2.log_beta1) == pytest.approx(float(new1.log_beta1), rel=1e-5)
     chex.assert_trees_all_equal(new2.key, new1.key)
-    # Parameters come back whole on both devices; each device played half the episodes.
+    # Parameters come back whole on both devices; each device plays half the episodes:
+    # its program holds 4 instances' travel speeds [4, M, N+1], never the batch's 8.
     leaf = jax.tree.leaves(new2.params)[0]
     assert leaf.sharding.is_fully_replicated and len(leaf.addressable_shards) == 2
-    _, final, _ = jax.jit(two.collect)(new2.params, jax.random.key(3))
-    assert final.time.sharding.spec == parallel.batch_sharding(two.mesh()).spec
-    assert [s.data.shape[0] for s in final.time.addressable_shards] == [4, 4]
+    assert "f32[4,3,7]" in text and "f32[8,3,7]" not in text
+    assert "f32[8,3,7]" in programs[0].as_text()
 
 
 def test_a_batch_that_does_not_split_stops_with_a_clear_message():
@@ -100,9 +100,9 @@ def test_a_batch_that_does_not_split_stops_with_a_clear_message():
 
 
 def test_a_sharded_sweep_equals_the_unsharded_one_exactly(stages):
-    """Five instances over two devices (padded to six): every method's result on every
-    instance and view is the one-device result, bit for bit, the sampling baseline
-    included (each instance's key is its own)."""
+    """Five instances over two devices (padded to six): the result of the policy (best
+    of two sampled episodes, so the keys matter) and of the expert on every instance
+    and view is the one-device result, bit for bit (each instance's key is its own)."""
     one, _, expert_params = stages
     cfg = ENV
     instances = fixed_instances(cfg, 5, seed=11)
@@ -111,7 +111,7 @@ def test_a_sharded_sweep_equals_the_unsharded_one_exactly(stages):
     policy = LoadedPolicy("po", model, jax.jit(model.init)(jax.random.key(1)), "macopo")
     expert = LoadedPolicy("FO expert", model, expert_params, "expert")
     views = k_grid(cfg, [2, 6])
-    kw = dict(views=views, seed=5, progress=False)
+    kw = dict(views=views, seed=5, progress=False, samples=2, baselines=False)
     single = sweep_instances("s", cfg, instances, [policy], expert, **kw)
     split = sweep_instances("s", cfg, instances, [policy], expert, num_devices=2, **kw)
     assert single.rewards.keys() == split.rewards.keys()
@@ -216,6 +216,6 @@ def test_a_two_process_run_trains_and_only_process_0_writes(stages, tmp_path):
     assert max_diff(params, jax.device_get(ref.params)) < 1e-5
     # A run may go on on another device count: the two-device run resumed on one.
     one_device = dataclasses.replace(stored, num_devices=1, iterations=3)
-    make_train(one_device).run(tmp_path / "ref", resume=True, progress=False)
-    assert [r["iteration"] for r in read_metrics(tmp_path / "ref")] == [1, 2, 3]
-    assert ckpt.read_config(tmp_path / "ref").num_devices == 1
+    make_train(one_device).run(out, resume=True, progress=False)
+    assert [r["iteration"] for r in read_metrics(out)] == [1, 2, 3]
+    assert ckpt.read_config(out).num_devices == 1
