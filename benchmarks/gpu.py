@@ -46,7 +46,7 @@ def parts(reduced: bool, out: Path) -> list[tuple[str, list[str], float]]:
                        "--models", "cpu", "--batch", "128", "--repeats", "1", "--trained",
                        TRAINED, *o], 300),
             ("largest_batch", [py, f"{HERE}/largest_batch.py", "--model", "cpu", "--stages",
-                               "macopo", "--probe", "64", "256", "--max-steps", "1",
+                               "macopo", "--probe", "64", "256", "--max-steps", "2",
                                "--no-verify", *o], 240),
             ("k_sweep", [py, f"{HERE}/k_sweep.py", "--run", "cpu-macopo-k2", "--expert",
                          "cpu-expert", "--instances", "64", "--sizes", "50",

@@ -3,9 +3,10 @@
 For each stage, the training chunk the trainer runs (`Stage.jit_chunk`: one iteration,
 the state donated) is compiled at two batch sizes; XLA's memory analysis of each
 compiled program gives its peak (arguments + outputs - aliased donations + temporaries),
-nearly affine in the batch, and secant steps from the two points (each a compile)
-find the largest batch (a multiple of 64) whose peak fits the device's memory (a GPU's
-`bytes_limit`, less `--headroom`; on CPU the host's available memory). With `--verify`
+nearly affine in the batch, and secant then false-position steps from the two points
+(each a compile, aimed a little under the budget) find the largest batch (a multiple of
+64) whose peak fits the device's memory (a GPU's `bytes_limit`, less `--headroom`; on
+CPU the host's available memory). With `--verify`
 (the default on a GPU) one iteration is run at it: an out-of-memory error halves the
 batch until one runs.
 
@@ -100,30 +101,51 @@ def runs(call) -> bool:
         raise
 
 
+def search(
+    peak_of, probes, budget: float, tolerance: float, max_steps: int, max_batch: int
+) -> list[tuple]:
+    """Points `(batch, peak, ...)` from `peak_of(batch)` (a tuple led by the peak).
+
+    The peak is close to affine in the batch but not exactly (XLA's buffer reuse changes
+    with the sizes), so each step aims a little under the budget: a secant step from the
+    two largest batches while every point fits, then false position between the largest
+    batch that fits and the smallest that does not. Batches are multiples of 64.
+    """
+    points = [(b, *peak_of(b)) for b in probes]
+    aim = budget * (1 - tolerance / 2)
+    for _ in range(max_steps):
+        under = sorted(q for q in points if q[1] <= budget)
+        over = sorted(q for q in points if q[1] > budget)
+        if under and budget - under[-1][1] < tolerance * budget:
+            break
+        if under and over:
+            lo, hi = under[-1], over[0]
+        else:
+            lo, hi = (under or over)[-2:] if under else over[:2]
+        slope = (hi[1] - lo[1]) / (hi[0] - lo[0]) if hi[0] != lo[0] else 1.0
+        target = int(lo[0] + (aim - lo[1]) / max(slope, 1.0)) // 64 * 64
+        target = min(target, max_batch, over[0][0] - 64 if over else max_batch)
+        if target < 64 or target in [q[0] for q in points]:
+            break
+        points.append((target, *peak_of(target)))
+    return points
+
+
 def measure(stage_name: str, args, limit: int) -> dict:
     budget = limit * (1 - args.headroom)
-    points = []  # (batch, peak bytes)
-    for b in args.probe:
-        peak, parts, seconds, call = peak_bytes(stage_name, args.model, b)
-        points.append((b, peak, seconds))
+    compiled = {}
+
+    def peak_of(batch):
+        peak, parts, seconds, call = peak_bytes(stage_name, args.model, batch)
+        compiled[batch] = (parts, call)
+        return peak, seconds
+
+    points = search(peak_of, args.probe, budget, args.tolerance, args.max_steps,
+                    args.max_batch)  # fmt: skip
     per_instance = (points[1][1] - points[0][1]) / (points[1][0] - points[0][0])
-    # Secant steps on (batch, peak) towards the budget: the peak is close to affine in
-    # the batch but not exactly (XLA's buffer reuse changes with the sizes).
-    for _ in range(args.max_steps):
-        (b0, p0, _), (b1, p1, _) = points[-2], points[-1]
-        slope = (p1 - p0) / (b1 - b0) if b1 != b0 else per_instance
-        target = int(b1 + (budget - p1) / max(slope, 1.0)) // 64 * 64
-        target = max(64, min(target, args.max_batch))
-        if target in [p[0] for p in points]:
-            break
-        peak, parts, seconds, call = peak_bytes(stage_name, args.model, target)
-        points.append((target, peak, seconds))
-        if peak <= budget and (budget - peak) < args.tolerance * budget:
-            break
     fitting = [p for p in points if p[1] <= budget]
     best = max(fitting) if fitting else min(points)
-    if best[0] != points[-1][0]:
-        peak, parts, seconds, call = peak_bytes(stage_name, args.model, best[0])
+    parts, call = compiled[best[0]]
     row = {
         "stage": stage_name,
         "model": args.model,
@@ -161,7 +183,7 @@ def main() -> None:
     p.add_argument("--probe", nargs=2, type=int, default=[256, 1024], metavar=("B1", "B2"))
     p.add_argument("--headroom", type=float, default=0.05, help="share of memory left free")
     p.add_argument("--max-batch", type=int, default=1 << 20)
-    p.add_argument("--max-steps", type=int, default=4, help="secant steps after the probes")
+    p.add_argument("--max-steps", type=int, default=4, help="compiles after the probes")
     p.add_argument("--tolerance", type=float, default=0.1, help="stop within this of the budget")
     p.add_argument("--verify", action=argparse.BooleanOptionalAction, default=None,
                    help="run one iteration at the batch found (default: on a GPU)")  # fmt: skip
