@@ -26,6 +26,10 @@ SETUPS = {
         "XLA_FLAGS": "--xla_force_host_platform_device_count=2 --xla_cpu_multi_thread_eigen=false",
     },
 }
+# Two independent `1-core` processes, one per core, each on half the batch, timed at the
+# same moments (`barrier`): data parallelism with no communication at all, the ceiling
+# of what two devices on this host can reach.
+PROCESSES_SETUP = "2-processes"
 
 
 def cpu_facts() -> dict:
@@ -106,6 +110,47 @@ def run_worker(script: str, setup: str, extra_args: list[str]) -> dict:
     if proc.returncode != 0:
         raise RuntimeError(f"worker {setup} failed:\n{proc.stderr[-4000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def run_workers(script: str, per_process_args: list[list[str]]) -> list[dict]:
+    """`PROCESSES_SETUP`: one `1-core` worker per argument list, each pinned to its own
+    core, all at once, meeting at `barrier` (a fresh directory) before each timing; the
+    JSON each prints on its last line."""
+    import tempfile
+
+    spec = SETUPS["1-core"]
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + spec["XLA_FLAGS"]).strip()
+    world = len(per_process_args)
+    with tempfile.TemporaryDirectory() as rendezvous:
+        procs = []
+        for rank, args in enumerate(per_process_args):
+            cmd = ["taskset", "-c", str(rank), sys.executable, script, "--worker", "1-core"]
+            cmd += [*args, "--barrier", rendezvous, "--rank", str(rank), "--world", str(world)]
+            procs.append(
+                subprocess.Popen(
+                    cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+                )
+            )
+        outs = [proc.communicate() for proc in procs]
+    for proc, (_, err) in zip(procs, outs, strict=True):
+        if proc.returncode != 0:
+            raise RuntimeError(f"worker of {PROCESSES_SETUP} failed:\n{err[-4000:]}")
+    return [json.loads(out.strip().splitlines()[-1]) for out, _ in outs]
+
+
+def barrier(rendezvous: str | None, name: str, rank: int, world: int, timeout: float = 600):
+    """Waits until all `world` workers sharing the directory `rendezvous` reach `name`
+    (no-op without one)."""
+    if rendezvous is None:
+        return
+    root = Path(rendezvous)
+    (root / f"{name}.{rank}").touch()
+    deadline = time.monotonic() + timeout
+    while not all((root / f"{name}.{r}").exists() for r in range(world)):
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"barrier {name!r}: not every worker arrived in {timeout:.0f} s")
+        time.sleep(0.01)
 
 
 def write_results(name: str, payload: dict, table: str, out_dir: Path | None = None) -> Path:

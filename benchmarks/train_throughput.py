@@ -37,11 +37,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (
+    PROCESSES_SETUP,
     RESULTS,
+    barrier,
     machine_info,
     markdown_table,
     matmul_peak,
     run_worker,
+    run_workers,
     timed,
     write_results,
 )
@@ -91,7 +94,8 @@ def measure(model_name: str, stage: str, args, trained) -> dict:
     expert_stage = Stage.create(stage_config(model_name, "expert", args.batch))
     stage_obj = Stage.create(config, expert_stage.model)
     init_params = trained if (trained is not None and model_name == "cpu") else None
-    state = stage_obj.init(jax.random.key(0), init_params)
+    # (`PROCESSES_SETUP`: each process its own episodes, as the devices of a split batch)
+    state = stage_obj.init(jax.random.key(args.rank), init_params)
     expert_params = None
     if stage == "macopo":
         expert_params = (
@@ -108,6 +112,7 @@ def measure(model_name: str, stage: str, args, trained) -> dict:
         carried[0], metrics = compiled(carried[0], expert_params)
         return metrics
 
+    barrier(args.barrier, f"{model_name}-{stage}", args.rank, args.world)
     first, best, metrics = timed(call, repeats=args.repeats)
     state = carried[0]
     live = float(metrics["decisions"].mean())
@@ -115,7 +120,7 @@ def measure(model_name: str, stage: str, args, trained) -> dict:
     per_iter = best / args.chunk
     flops = useful_flops(stage_obj.model, state.params, stage, live, args.batch)
     row = {
-        "setup": args.worker,
+        "setup": PROCESSES_SETUP if args.barrier else args.worker,
         "num_devices": devices,
         "model": model_name,
         "variant": stage_obj.model.model_config.variant,
@@ -200,7 +205,10 @@ def render(res: dict, anchor: dict | None) -> str:
         "_count=2, the batch split over both devices (`TrainConfig.num_devices = 2`, "
         "`jax.sharding`, GSPMD), XLA's default threads; `2-devices-1-thread` = the same "
         "with --xla_cpu_multi_thread_eigen=false (each device runs its part on its own "
-        f"thread). Matmul peak (GFLOP/s, one device) in this run: {peaks}."
+        f"thread); `{PROCESSES_SETUP}` = two `1-core` processes, one per core, each on half "
+        "the batch, timed at the same moments, instances/s summed: data parallelism with "
+        "no communication, the ceiling for two devices on this host. Matmul peak "
+        f"(GFLOP/s, one device) in this run: {peaks}."
         "\n\n" + markdown_table(headers, rows) + "\n\n" + scaling_table(res["rows"])
     )
     if anchor:
@@ -220,8 +228,11 @@ def scaling_table(rows: list[dict]) -> str:
     by = {(r["model"], r["stage"], r["setup"]): r["instances_per_s"] for r in rows}
     headers = ["model", "stage", *[f"{s} inst/s" for s in setups]]
     refs = [s for s in ("1-core", "2-threads") if s in setups]
-    multi = [s for s in setups if s.startswith("2-devices")]
-    headers += [f"{s} / {ref}" for s in multi for ref in refs]
+    devices = [s for s in setups if s.startswith("2-devices")]
+    pairs = [(s, ref) for s in [*devices, PROCESSES_SETUP] if s in setups for ref in refs]
+    if PROCESSES_SETUP in setups:  # how close two devices come to the ceiling
+        pairs += [(s, PROCESSES_SETUP) for s in devices]
+    headers += [f"{s} / {ref}" for s, ref in pairs]
     out = []
     for model, stage in dict.fromkeys((r["model"], r["stage"]) for r in rows):
         line = [model, stage, *[by.get((model, stage, s), float("nan")) for s in setups]]
@@ -229,11 +240,36 @@ def scaling_table(rows: list[dict]) -> str:
             f"{by[(model, stage, s)] / by[(model, stage, ref)]:.2f}x"
             if (model, stage, s) in by and (model, stage, ref) in by
             else "-"
-            for s in multi
-            for ref in refs
+            for s, ref in pairs
         ]
         out.append(line)
     return "Scaling (same run, same global batch):\n\n" + markdown_table(headers, out)
+
+
+def half_batch(extra: list[str], batch: int) -> list[str]:
+    if batch % 2:
+        raise ValueError(f"{PROCESSES_SETUP} splits the batch in two; --batch {batch} is odd")
+    i = extra.index("--batch")
+    return [*extra[: i + 1], str(batch // 2), *extra[i + 2 :]]
+
+
+def combine(parts: list[dict]) -> dict:
+    """`PROCESSES_SETUP`: one row per stage from each process's row at half the batch:
+    instances/s summed, seconds per iteration the slower process's."""
+    rows = []
+    for same in zip(*(part["rows"] for part in parts), strict=True):
+        row = dict(same[0])
+        row["batch"] = sum(r["batch"] for r in same)
+        row["instances_per_s"] = sum(r["instances_per_s"] for r in same)
+        row["s_per_iteration"] = max(r["s_per_iteration"] for r in same)
+        row["gflops"] = sum(r["gflops"] for r in same)
+        row["pct_peak"] = sum(r["pct_peak"] for r in same) / len(same)
+        row["live_decisions"] = sum(r["live_decisions"] for r in same) / len(same)
+        row["scanned_steps"] = max(r["scanned_steps"] for r in same)
+        row["compile_s"] = max(r["compile_s"] for r in same)
+        rows.append(row)
+    peak = min(part["peak_gflops"] for part in parts)
+    return {"machine": parts[0]["machine"], "devices": 1, "peak_gflops": peak, "rows": rows}
 
 
 def main() -> None:
@@ -247,10 +283,13 @@ def main() -> None:
     p.add_argument(
         "--setups",
         nargs="+",
-        default=["1-core", "2-threads", "2-devices", "2-devices-1-thread"],
-        choices=["1-core", "2-threads", "2-devices", "2-devices-1-thread"],
+        default=["1-core", "2-threads", "2-devices", "2-devices-1-thread", PROCESSES_SETUP],
+        choices=["1-core", "2-threads", "2-devices", "2-devices-1-thread", PROCESSES_SETUP],
         help="core setups, each in its own process (see the table's header)",
     )
+    p.add_argument("--barrier", help=argparse.SUPPRESS)  # PROCESSES_SETUP's workers
+    p.add_argument("--rank", type=int, default=0, help=argparse.SUPPRESS)
+    p.add_argument("--world", type=int, default=1, help=argparse.SUPPRESS)
     p.add_argument("--trained", type=Path, help="cpu-preset expert run directory")
     p.add_argument("--no-anchor", action="store_true", help="skip the RL4CO anchor")
     p.add_argument("--anchor-steps", type=int, default=5)
@@ -269,7 +308,9 @@ def main() -> None:
     res: dict = {"rows": [], "by_setup": {}}
     for setup in args.setups:
         _log(f"setup {setup} ...")
-        part = run_worker(__file__, setup, extra)
+        part = run_worker(__file__, setup, extra) if setup != PROCESSES_SETUP else None
+        if part is None:
+            part = combine(run_workers(__file__, [half_batch(extra, args.batch)] * 2))
         res["machine"] = part["machine"]
         res["rows"] += part["rows"]
         res["by_setup"][setup] = {k: part[k] for k in ("machine", "devices", "peak_gflops")}
