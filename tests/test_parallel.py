@@ -102,7 +102,10 @@ def test_a_batch_that_does_not_split_stops_with_a_clear_message():
 def test_a_sharded_sweep_equals_the_unsharded_one_exactly(stages):
     """Five instances over two devices (padded to six): the result of the policy (best
     of two sampled episodes, so the keys matter) and of the expert on every instance
-    and view is the one-device result, bit for bit (each instance's key is its own)."""
+    and view is the one-device result, bit for bit (each instance's key is its own):
+    every reward and count of every row. The divergence from the expert (tv) is a mean
+    of softmax differences, whose last bits XLA's vectorised exp may round differently
+    at another per-device batch shape (seen on one host): it agrees to 1e-6."""
     one, _, expert_params = stages
     cfg = ENV
     instances = fixed_instances(cfg, 5, seed=11)
@@ -118,7 +121,13 @@ def test_a_sharded_sweep_equals_the_unsharded_one_exactly(stages):
     for k in single.rewards:
         np.testing.assert_array_equal(split.rewards[k], single.rewards[k], err_msg=str(k))
         assert split.rewards[k].shape == (5,)
-    assert [r | {} for r in split.rows] == [r | {} for r in single.rows]
+    tv = ("tv_mean", "tv_max")
+    exact = lambda rows: [{k: v for k, v in r.items() if k not in tv} for r in rows]  # noqa: E731
+    assert exact(split.rows) == exact(single.rows)
+    with_tv = [(a, b) for a, b in zip(split.rows, single.rows, strict=True) if "tv_mean" in b]
+    assert with_tv
+    for a, b in with_tv:
+        assert [a[k] for k in tv] == pytest.approx([b[k] for k in tv], rel=1e-6, abs=1e-7)
     assert {t["num_devices"] for t in split.timings} == {2}
 
 
