@@ -7,6 +7,14 @@ import os
 # The suite runs in two pytest-xdist workers (pyproject addopts): on a GPU, two processes
 # that each preallocate most of its memory would not fit.
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+# The suite's programs are tiny and compiled once each, so compiling is most of its time:
+# XLA's CPU backend at optimisation level 0 (JAXVRP_TEST_XLA_OPT, unless XLA_FLAGS sets
+# one) compiles them faster (a third off tests/test_policy.py on a 2-core host). The
+# rules tested hold at any level; the benchmarks keep XLA's default.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    level = os.environ.get("JAXVRP_TEST_XLA_OPT", "0")
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level={level}"
+    os.environ["XLA_FLAGS"] = flags.strip()
 
 import jax
 
