@@ -556,12 +556,14 @@ def test_episode_and_batch_paths_equal_apply_and_skip_ended_chunks(shared_model)
         env, pol, 0, states, tss, record_observations=True, record_full_observations=True
     )
     obs, full, live = traj.observation, traj.full_observation, traj.valid  # [B, T, ...]
+    # Each path is its own program, summing in its own order: float32 agreement to 1e-4
+    # (seen 8e-5 relative with the suite's XLA optimisation level 0, conftest).
     per_step_fn = jax.jit(jax.vmap(jax.vmap(model.apply, in_axes=(None, 0)), in_axes=(None, 0)))
     per_step, per_step_full = per_step_fn(params, obs), per_step_fn(params, full)
     episode = jax.jit(jax.vmap(model.apply_episode, in_axes=(None, 0, 0)))(
         params, states.instance, obs
     )
-    chex.assert_trees_all_close(episode, per_step, rtol=1e-5, atol=1e-5)
+    chex.assert_trees_all_close(episode, per_step, rtol=1e-4, atol=5e-5)
 
     # Two groups of 2 episodes, sorted by length: each group runs its chunks up to its
     # own longest episode; the outputs of the steps it skipped are 0.
@@ -575,8 +577,8 @@ def test_episode_and_batch_paths_equal_apply_and_skip_ended_chunks(shared_model)
         ran[members, : -(-lengths[members].max() // chunk) * chunk] = True
     assert not ran.all() and not ran[order[2:]].any(axis=0).all()  # groups skipped steps
     assert bool(jnp.all(logits[~ran] == 0)) and bool(jnp.all(values[~ran] == 0))
-    np.testing.assert_allclose(logits[ran], per_step[0][ran], rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(values[ran], per_step[1][ran], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(logits[ran], per_step[0][ran], rtol=1e-4, atol=5e-5)
+    np.testing.assert_allclose(values[ran], per_step[1][ran], rtol=1e-4, atol=5e-5)
 
     # Stage 2 in one pass: the logits of the PO view, the values of the FO view.
     def pair(p):
@@ -584,8 +586,8 @@ def test_episode_and_batch_paths_equal_apply_and_skip_ended_chunks(shared_model)
 
     logits, values = jax.jit(pair)(params)
     live_np = np.asarray(live)
-    np.testing.assert_allclose(logits[live_np], per_step[0][live_np], rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(values[live_np], per_step_full[1][live_np], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(logits[live_np], per_step[0][live_np], rtol=1e-4, atol=5e-5)
+    np.testing.assert_allclose(values[live_np], per_step_full[1][live_np], rtol=1e-4, atol=5e-5)
 
     def loss(p):
         logits, values = pair(p)
