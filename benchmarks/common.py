@@ -97,15 +97,23 @@ def matmul_peak(n: int = 2048, repeats: int = 5) -> float:
     return 2 * n**3 / best / 1e9
 
 
-def run_worker(script: str, setup: str, extra_args: list[str]) -> dict:
-    """Runs `script --worker SETUP ...` in a fresh process with that setup's core
-    pinning and XLA flags; returns the JSON it prints on its last line."""
+def _worker(script: str, setup: str, extra_args: list[str], core: str | None = None):
+    """(command, environment) of `script --worker SETUP ...` with that setup's XLA flags,
+    pinned to the setup's cores (or to `core`)."""
     spec = SETUPS[setup]
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + spec["XLA_FLAGS"]).strip()
     cmd = [sys.executable, script, "--worker", setup, *extra_args]
-    if spec["taskset"] is not None:
-        cmd = ["taskset", "-c", spec["taskset"], *cmd]
+    cores = core if core is not None else spec["taskset"]
+    if cores is not None:
+        cmd = ["taskset", "-c", cores, *cmd]
+    return cmd, env
+
+
+def run_worker(script: str, setup: str, extra_args: list[str]) -> dict:
+    """Runs `script --worker SETUP ...` in a fresh process with that setup's core
+    pinning and XLA flags; returns the JSON it prints on its last line."""
+    cmd, env = _worker(script, setup, extra_args)
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         raise RuntimeError(f"worker {setup} failed:\n{proc.stderr[-4000:]}")
@@ -118,15 +126,12 @@ def run_workers(script: str, per_process_args: list[list[str]]) -> list[dict]:
     JSON each prints on its last line."""
     import tempfile
 
-    spec = SETUPS["1-core"]
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + spec["XLA_FLAGS"]).strip()
     world = len(per_process_args)
     with tempfile.TemporaryDirectory() as rendezvous:
         procs = []
         for rank, args in enumerate(per_process_args):
-            cmd = ["taskset", "-c", str(rank), sys.executable, script, "--worker", "1-core"]
-            cmd += [*args, "--barrier", rendezvous, "--rank", str(rank), "--world", str(world)]
+            sync = ["--barrier", rendezvous, "--rank", str(rank), "--world", str(world)]
+            cmd, env = _worker(script, "1-core", [*args, *sync], core=str(rank))
             procs.append(
                 subprocess.Popen(
                     cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True

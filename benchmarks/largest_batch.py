@@ -120,8 +120,8 @@ def search(
             break
         if under and over:
             lo, hi = under[-1], over[0]
-        else:
-            lo, hi = (under or over)[-2:] if under else over[:2]
+        else:  # extrapolate from the two largest that fit, or the two smallest that do not
+            lo, hi = under[-2:] if under else over[:2]
         slope = (hi[1] - lo[1]) / (hi[0] - lo[0]) if hi[0] != lo[0] else 1.0
         target = int(lo[0] + (aim - lo[1]) / max(slope, 1.0)) // 64 * 64
         target = min(target, max_batch, over[0][0] - 64 if over else max_batch)

@@ -308,9 +308,10 @@ def main() -> None:
     res: dict = {"rows": [], "by_setup": {}}
     for setup in args.setups:
         _log(f"setup {setup} ...")
-        part = run_worker(__file__, setup, extra) if setup != PROCESSES_SETUP else None
-        if part is None:
+        if setup == PROCESSES_SETUP:
             part = combine(run_workers(__file__, [half_batch(extra, args.batch)] * 2))
+        else:
+            part = run_worker(__file__, setup, extra)
         res["machine"] = part["machine"]
         res["rows"] += part["rows"]
         res["by_setup"][setup] = {k: part[k] for k in ("machine", "devices", "peak_gflops")}
