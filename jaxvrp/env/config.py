@@ -39,6 +39,12 @@ class EnvConfig:
         `None` means M-1.
       max_k2: K2, static size of the customer-neighbour buffer (1 <= k2 <= K2 <= N);
         `None` means N.
+      num_customers_range: (lo, hi) with 1 <= lo <= hi <= N: `generate` draws each
+        instance's own number of customers n ~ U(lo, hi) inside the buffers of N
+        (customers n+1..N are padding, absent from the episode; SPEC section 1,
+        "Per-instance sizes"); `None` means n = N.
+      num_vehicles_range: (lo, hi) with 1 <= lo <= hi <= M: each instance's own number
+        of vehicles m ~ U(lo, hi) (vehicles m..M-1 absent); `None` means m = M.
     """
 
     num_customers: int = 50
@@ -57,6 +63,8 @@ class EnvConfig:
     dynamic_ratio: float = 0.0
     max_k1: int | None = None
     max_k2: int | None = None
+    num_customers_range: tuple[int, int] | None = None
+    num_vehicles_range: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         n, m = self.num_customers, self.num_vehicles
@@ -101,6 +109,18 @@ class EnvConfig:
         k2 = self.max_k2
         if k2 is not None:
             _check(is_int(k2) and 1 <= k2 <= n, "max_k2", f"None or an int in [1, {n}]", k2)
+        for name, full, size in (
+            ("num_customers_range", n, "num_customers"),
+            ("num_vehicles_range", m, "num_vehicles"),
+        ):
+            r = getattr(self, name)
+            ok = r is None or (
+                isinstance(r, tuple)
+                and len(r) == 2
+                and all(is_int(x) for x in r)
+                and 1 <= r[0] <= r[1] <= full
+            )
+            _check(ok, name, f"None or (lo, hi) with 1 <= lo <= hi <= {size} = {full}", r)
 
     @property
     def num_nodes(self) -> int:
@@ -129,6 +149,11 @@ class EnvConfig:
         n, m = self.num_customers, self.num_vehicles
         reveals = n if self.dynamic_ratio > 0 else 0
         return 2 * n + m * (reveals + 1)
+
+    @property
+    def mixed_sizes(self) -> bool:
+        """Instances draw their own number of customers or vehicles (padding)."""
+        return self.num_customers_range is not None or self.num_vehicles_range is not None
 
     @property
     def fleet_factors(self) -> tuple[float, ...]:

@@ -7,9 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxvrp.env.config import EnvConfig
-from jaxvrp.env.constants import DEPOT, EXPIRED, HIDDEN, LATE, PENDING, SERVED
+from jaxvrp.env.constants import ABSENT, DEPOT, EXPIRED, HIDDEN, LATE, PENDING, SERVED
 from jaxvrp.env.generator import generate_instance
 from jaxvrp.env.observation import build_observation, node_position, squared_norm
+from jaxvrp.env.padding import check_sizes, present_customers, present_vehicles
 from jaxvrp.env.types import Instance, Observation, State, TimeStep
 
 
@@ -62,29 +63,46 @@ class VRPTW:
         first decision and observes it with (k1, k2).
 
         k1 in [0, K1] and k2 in [1, K2] (K1, K2 = `config.K1`, `config.K2`): concrete
-        values outside raise `ValueError`; traced values are clipped into range.
+        values outside raise `ValueError`; traced values are clipped into range. Either
+        is then clamped to what the instance has (k1 <= m - 1, k2 <= n for an instance
+        with n customers and m vehicles in its buffers; `jaxvrp.env.padding`), so the
+        fully observable k = (M-1, N) is valid for every instance of a mixed batch.
+        Concrete sizes outside [1, N] / [1, M] raise `ValueError`; traced ones are
+        clipped.
         """
         cfg = self.config
         self._check_instance(instance)
+        m, n = cfg.num_vehicles, cfg.num_customers
+        n_inst = _size(instance.num_customers, n)
+        m_inst = _size(instance.num_vehicles, m)
+        # Fixed dtypes (floats float32, has_tw bool) whatever the caller built it from.
+        floats = instance.replace(num_customers=None, num_vehicles=None)
+        floats = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), floats)
+        instance = floats.replace(
+            has_tw=floats.has_tw != 0, num_customers=n_inst, num_vehicles=m_inst
+        )
+        present = present_customers(instance)
         reveal = instance.reveal
-        if cfg.dynamic_ratio == 0 and not _is_traced(reveal) and np.any(np.asarray(reveal) > 0):
+        if (
+            cfg.dynamic_ratio == 0
+            and not _is_traced(reveal)
+            and not _is_traced(n_inst)
+            and np.any(np.asarray(reveal)[np.asarray(present)] > 0)
+        ):
             raise ValueError(
                 "instance.reveal has times > 0 (dynamic requests) but EnvConfig.dynamic_ratio "
                 "is 0, whose max_steps bound (2N + M) assumes none: set dynamic_ratio > 0"
             )
-        k1 = _as_k(k1, "k1", 0, cfg.K1, "EnvConfig.max_k1")
-        k2 = _as_k(k2, "k2", 1, cfg.K2, "EnvConfig.max_k2")
-        # Fixed dtypes (floats float32, has_tw bool) whatever the caller built it from.
-        instance = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), instance)
-        m, n = cfg.num_vehicles, cfg.num_customers
+        k1 = jnp.minimum(_as_k(k1, "k1", 0, cfg.K1, "EnvConfig.max_k1"), m_inst - 1)
+        k2 = jnp.minimum(_as_k(k2, "k2", 1, cfg.K2, "EnvConfig.max_k2"), n_inst)
         state = State(
-            instance=instance.replace(has_tw=instance.has_tw != 0),
+            instance=instance,
             time=jnp.zeros((), jnp.float32),
             vehicle=jnp.zeros((), jnp.int32),
             vehicle_node=jnp.zeros((m,), jnp.int32),
             vehicle_avail=jnp.zeros((m,), jnp.float32),
-            vehicle_done=jnp.zeros((m,), bool),
-            status=jnp.full((n,), HIDDEN, jnp.int32),
+            vehicle_done=~present_vehicles(instance),
+            status=jnp.where(present, HIDDEN, ABSENT).astype(jnp.int32),
             k1=k1,
             k2=k2,
             total_reward=jnp.zeros((), jnp.float32),
@@ -285,6 +303,7 @@ class VRPTW:
                     f"instance.{name} must have shape {shape} for N={n}, M={m} "
                     f"(a single instance; vmap init for batches); got {got}"
                 )
+        check_sizes(instance)
 
 
 def _min_argmin(x: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -320,6 +339,13 @@ def _count_and_min(a: jax.Array, x: jax.Array) -> tuple[jax.Array, jax.Array]:
         lambda p, q: (p[0] + q[0], jnp.minimum(p[1], q[1])),
         (0,),
     )
+
+
+def _size(value, full: int) -> jax.Array:
+    """A per-instance size as an int32 scalar: `full` where None, clipped to [1, full]."""
+    if value is None:
+        return jnp.asarray(full, jnp.int32)
+    return jnp.clip(jnp.asarray(value), 1, full).astype(jnp.int32)
 
 
 def _is_traced(x) -> bool:

@@ -14,10 +14,26 @@ def generate_instance(config: EnvConfig, key: jax.Array) -> Instance:
 
     Integer quantities (coordinates, service times, ready times, widths, reveal times)
     are discrete uniforms on integer ranges, stored as float32. Speeds are sampled once
-    for every (vehicle, destination node) pair, so `step` needs no randomness.
+    for every (vehicle, destination node) pair, so `step` needs no randomness. With
+    `num_customers_range` / `num_vehicles_range` the instance's own sizes n, m are drawn
+    too (discrete uniforms; the rows beyond them are padding, drawn like the rest and
+    never read); without, the sizes are left None (the whole buffers).
     """
     n, m, h, v = config.num_customers, config.num_vehicles, config.horizon, config.mean_speed
     keys = jax.random.split(key, 10)
+    # Sizes from keys of their own, so a fixed-size config draws what it always drew.
+    size_keys = jax.random.split(jax.random.fold_in(key, 1), 2)
+    sizes = {}
+    for (name, r), k in zip(
+        (
+            ("num_customers", config.num_customers_range),
+            ("num_vehicles", config.num_vehicles_range),
+        ),
+        size_keys,
+        strict=True,
+    ):
+        if r is not None:
+            sizes[name] = jax.random.randint(k, (), r[0], r[1] + 1).astype(jnp.int32)
     grid = config.grid_size
     depot_xy = jax.random.randint(keys[0], (2,), 0, grid + 1).astype(jnp.float32)
     customer_xy = jax.random.randint(keys[1], (n, 2), 0, grid + 1).astype(jnp.float32)
@@ -55,4 +71,5 @@ def generate_instance(config: EnvConfig, key: jax.Array) -> Instance:
         price=jnp.full((n,), config.price, jnp.float32),
         reveal=reveal,
         speed=speed.astype(jnp.float32),
+        **sizes,
     )

@@ -1,9 +1,16 @@
 """The k-nearest observation of the acting vehicle (SPEC section 3).
 
-Built without sort, top_k or [C, C] intermediates, which are slow on XLA:CPU: a
-candidate's rank (the number of candidates strictly nearer, ties to the lower index)
-is accumulated over a Python-unrolled loop of elementwise compares that XLA fuses
-into one kernel; slot s then takes the row of the candidate of rank s.
+The k nearest of C candidates (by squared distance, ties to the lower index) are chosen
+by one of two methods, picked statically from C and the number of slots S
+(`selection_method`, measured on XLA:CPU, docs/design.md):
+
+- "ranks" (small C): a candidate's rank (the number of candidates strictly nearer) is
+  accumulated over a Python-unrolled loop of elementwise compares that XLA fuses into
+  one kernel; slot s then takes the candidate of rank s. O(C^2) work and a program that
+  grows with C, but no sort: the fastest form up to about a hundred candidates.
+- "top_k": `lax.top_k` of the negated distances, O(C log S) with a program whose size
+  does not depend on C (XLA's top-k keeps equal keys in index order, so ties go to the
+  lower index as in "ranks").
 """
 
 from __future__ import annotations
@@ -12,7 +19,14 @@ import jax
 import jax.numpy as jnp
 
 from jaxvrp.env.constants import PENDING
+from jaxvrp.env.padding import present_vehicles
 from jaxvrp.env.types import Instance, Observation, State
+
+SELECTION_METHODS = ("ranks", "top_k")
+# "ranks" while C <= RANKS_MAX_CANDIDATES, or C <= RANKS_MAX_FULL with S > C / 2 (a
+# near-full view, where top-k is a whole sort): the crossovers measured on XLA:CPU.
+RANKS_MAX_CANDIDATES = 128
+RANKS_MAX_FULL = 256
 
 
 def node_position(instance: Instance, node: jax.Array) -> jax.Array:
@@ -52,6 +66,39 @@ def slot_ids(rank: jax.Array, k: jax.Array, num_slots: int) -> jax.Array:
     return jnp.where(slots < k, ids, 0)
 
 
+def selection_method(num_candidates: int, num_slots: int) -> str:
+    """The faster exact method for S = `num_slots` nearest of C = `num_candidates`
+    (static sizes): "ranks" for small C, else "top_k" (module docstring)."""
+    c, s = num_candidates, num_slots
+    if c <= RANKS_MAX_CANDIDATES or (c <= RANKS_MAX_FULL and 2 * s > c):
+        return "ranks"
+    return "top_k"
+
+
+def nearest_slots(
+    sq_dist: jax.Array,
+    candidate: jax.Array,
+    k: jax.Array,
+    num_slots: int,
+    method: str | None = None,
+) -> jax.Array:
+    """[S] int32: 1 + the index of the s-th nearest candidate in slot s (s < k, nearest
+    first by (squared distance, index)), 0 where the slot stays empty. `method` None picks
+    `selection_method(C, S)`; both methods give the same slots."""
+    c = sq_dist.shape[0]
+    method = selection_method(c, num_slots) if method is None else method
+    if method not in SELECTION_METHODS:
+        raise ValueError(f"method must be one of {SELECTION_METHODS}; got {method!r}")
+    if num_slots == 0:
+        return jnp.zeros((0,), jnp.int32)
+    if method == "ranks":
+        return slot_ids(nearest_ranks(sq_dist, candidate), k, num_slots)
+    key = jnp.where(candidate, -sq_dist, -jnp.inf)
+    _, idx = jax.lax.top_k(key, num_slots)
+    filled = candidate[idx] & (jnp.arange(num_slots) < k)
+    return jnp.where(filled, idx + 1, 0).astype(jnp.int32)
+
+
 def _take_rows(table: jax.Array, ids: jax.Array) -> jax.Array:
     """[S, F]: rows of `table` [C, F] for the slot ids of `slot_ids`, zeros where empty."""
     rows = jnp.take(table, jnp.maximum(ids - 1, 0), axis=0, mode="clip")
@@ -62,7 +109,9 @@ def build_observation(
     state: State, k1: jax.Array, k2: jax.Array, max_k1: int, max_k2: int
 ) -> Observation:
     """The acting vehicle's view with k1 vehicles and k2 customers in static buffers
-    of `max_k1` and `max_k2` slots. k1, k2 must already lie in [0, max_k1], [1, max_k2]."""
+    of `max_k1` and `max_k2` slots. k1, k2 must already lie in [0, max_k1], [1, max_k2];
+    padding customers are never PENDING and padding vehicles are never candidates, so a
+    k above the instance's own size leaves the extra slots empty."""
     inst = state.instance
     t = state.time
     v = state.vehicle
@@ -71,7 +120,7 @@ def build_observation(
     # Customers: the k2 nearest PENDING ones.
     rel = inst.customer_xy - pos  # [N, 2]
     sq = squared_norm(rel)
-    cust_ids = slot_ids(nearest_ranks(sq, state.status == PENDING), k2, max_k2)  # = node ids
+    cust_ids = nearest_slots(sq, state.status == PENDING, k2, max_k2)  # = node ids
     table = jnp.concatenate(
         [
             rel,
@@ -90,7 +139,8 @@ def build_observation(
     m = state.vehicle_node.shape[0]
     vrel = node_position(inst, state.vehicle_node) - pos  # [M, 2]
     vsq = squared_norm(vrel)
-    veh_ids = slot_ids(nearest_ranks(vsq, jnp.arange(m) != v), k1, max_k1)
+    others = (jnp.arange(m) != v) & present_vehicles(inst)
+    veh_ids = nearest_slots(vsq, others, k1, max_k1)
     vtable = jnp.concatenate(
         [
             vrel,

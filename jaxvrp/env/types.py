@@ -26,6 +26,11 @@ class Instance:
     price: jax.Array  # [N] float32: reward r_j of an on-time visit
     reveal: jax.Array  # [N] float32, minutes: reveal time a_j (0 = known at the start)
     speed: jax.Array  # [M, N+1] float32, km/min: speed of vehicle m towards node n
+    # Per-instance sizes inside the static buffers (SPEC section 1, "Per-instance sizes"):
+    # customers 1..n and vehicles 0..m-1 take part; the rest are padding, absent from the
+    # episode (their data is never read). None means the whole buffer (n = N, m = M).
+    num_customers: jax.Array | None = None  # [] int32: n, 1 <= n <= N
+    num_vehicles: jax.Array | None = None  # [] int32: m, 1 <= m <= M
 
 
 @struct.dataclass
@@ -37,10 +42,10 @@ class State:
     vehicle: jax.Array  # [] int32: the vehicle that acts next
     vehicle_node: jax.Array  # [M] int32: node each vehicle is at or committed to
     vehicle_avail: jax.Array  # [M] float32, minutes: when each vehicle is next free
-    vehicle_done: jax.Array  # [M] bool: the vehicle takes no more decisions
-    status: jax.Array  # [N] int32: customer status codes (jaxvrp.env.constants)
-    k1: jax.Array  # [] int32: number of other vehicles observed, 0 <= k1 <= K1
-    k2: jax.Array  # [] int32: number of customers observed, 1 <= k2 <= K2
+    vehicle_done: jax.Array  # [M] bool: the vehicle takes no more decisions (padding: from t = 0)
+    status: jax.Array  # [N] int32: customer status codes (jaxvrp.env.constants; ABSENT = padding)
+    k1: jax.Array  # [] int32: number of other vehicles observed, 0 <= k1 <= min(K1, m-1)
+    k2: jax.Array  # [] int32: number of customers observed, 1 <= k2 <= min(K2, n)
     total_reward: jax.Array  # [] float32: sum of every reward so far (init's included)
     step_count: jax.Array  # [] int32: decisions executed so far (no-op steps excluded)
     done: jax.Array  # [] bool: the episode has ended

@@ -469,9 +469,35 @@ class PolicyNetwork(nn.Module):
 
     def decode(self, cache: EpisodeCache | None, obs: Observation) -> tuple[jax.Array, jax.Array]:
         """(logits [1+K2], value []) using the per-episode cache of `encode`. Customers
-        outside the observation's slots are masked out before any softmax."""
-        logits, values = self.decode_many(cache, jax.tree.map(lambda x: x[None], obs))
+        outside the observation's slots are masked out before any softmax.
+
+        With fewer slots than customers (K2 < N, a PO view) the cached keys and values
+        of the observed slots are gathered and the decision runs over the K2 slots, so
+        its cost does not grow with N; with K2 = N it runs over the cache in node order.
+        The same numbers either way (the slot features are the node-order ones)."""
+        many = jax.tree.map(lambda x: x[None], obs)
+        if self.config.variant == "fast" and obs.customer_nodes.shape[0] < self.num_customers:
+            logits, values = self._decode_slots(cache, many)
+        else:
+            logits, values = self.decode_many(cache, many)
         return logits[0], values[0]
+
+    def _decode_slots(self, cache: EpisodeCache, obs: Observation) -> tuple[jax.Array, jax.Array]:
+        """`decode_many` of ONE observation [1, ...] over its K2 slots: the cache's
+        columns of the observed customers (zeros in empty slots), the dynamic part read
+        from the slots (as `__call__` does)."""
+        ids = jnp.clip(obs.customer_nodes[0] - 1, 0, self.num_customers - 1)  # [K2]
+        filled = obs.customer_mask[0]
+
+        def gather(tables):
+            if tables is None:
+                return None
+            return tuple(jnp.where(filled, jnp.take(t, ids, axis=2), 0.0) for t in tables)
+
+        tables = {"actor": gather(cache.actor), "critic": gather(cache.critic)}
+        dyn = jax.vmap(feats.dynamic_from_observation, in_axes=(0, None))(obs, self.scales)
+        inputs = (dyn, obs.customer_mask, *jax.vmap(self._shared_inputs)(obs))
+        return self._fast(tables, inputs, obs, None)
 
     def decode_many(
         self, cache: EpisodeCache | None, obs: Observation
