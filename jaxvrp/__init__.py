@@ -1,7 +1,16 @@
 """jaxvrp: multi-vehicle routing with time windows under restricted observability, in JAX."""
 
 from jaxvrp.env.config import EnvConfig
-from jaxvrp.env.constants import DEPOT, EXPIRED, HIDDEN, LATE, PENDING, SERVED, STATUS_NAMES
+from jaxvrp.env.constants import (
+    ABSENT,
+    DEPOT,
+    EXPIRED,
+    HIDDEN,
+    LATE,
+    PENDING,
+    SERVED,
+    STATUS_NAMES,
+)
 from jaxvrp.env.dynamics import VRPTW
 from jaxvrp.env.files import read_instance
 from jaxvrp.env.heuristics import (
@@ -10,6 +19,7 @@ from jaxvrp.env.heuristics import (
     make_nearest_feasible,
     random_policy,
 )
+from jaxvrp.env.padding import pad_instance
 from jaxvrp.env.rollout import Policy, Trajectory, batch_reset, rollout
 from jaxvrp.env.types import Instance, Observation, State, TimeStep
 from jaxvrp.eval import k_sweep
@@ -26,6 +36,7 @@ from jaxvrp.train import TrainConfig, load_policy, make_train
 __version__ = "0.1.0"
 
 __all__ = [
+    "ABSENT",
     "DEPOT",
     "EXPIRED",
     "HIDDEN",
@@ -55,6 +66,7 @@ __all__ = [
     "make_policy",
     "make_sampling_policy",
     "make_train",
+    "pad_instance",
     "random_policy",
     "read_instance",
     "rollout",

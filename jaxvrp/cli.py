@@ -308,7 +308,30 @@ def _evaluate_parser(sub):
         help="add the PyVRP hindsight reference, SECONDS per instance (one value, or one "
         "per size); kept in --out and reused by a rerun (needs the hindsight extra)",
     )
-    p.add_argument("--workers", type=int, default=1, help="processes for the hindsight solver")
+    p.add_argument(
+        "--rolling-horizon",
+        type=float,
+        metavar="SECONDS",
+        help="add the rolling-horizon baseline (PyVRP re-plans at every decision, SECONDS "
+        "each) at the full view and at each --rolling-k2; kept in --out and reused by a "
+        "rerun (needs the hindsight extra)",
+    )
+    p.add_argument(
+        "--rolling-k2",
+        type=int,
+        nargs="+",
+        default=[20],
+        metavar="K2",
+        help="PO views of the rolling-horizon baseline, k1 = M-1 (default: 20)",
+    )
+    p.add_argument(
+        "--rolling-iterations",
+        type=int,
+        help="also stop each re-plan after this many PyVRP iterations (reproducible runs)",
+    )
+    p.add_argument(
+        "--workers", type=int, default=1, help="processes for the PyVRP solves (hindsight, rolling)"
+    )
     p.add_argument(
         "--file",
         type=Path,
@@ -376,10 +399,20 @@ def _evaluate(args) -> int:
                 f"--hindsight takes one value or one per size ({len(args.sizes)}); "
                 f"got {len(args.hindsight)}"
             )
+    if args.rolling_horizon is not None and not args.rolling_horizon > 0:
+        raise ValueError(f"--rolling-horizon must be > 0 seconds; got {args.rolling_horizon}")
+    if args.rolling_iterations is not None and args.rolling_iterations < 1:
+        raise ValueError(f"--rolling-iterations must be >= 1; got {args.rolling_iterations}")
+    if any(k < 1 for k in args.rolling_k2):
+        raise ValueError(f"--rolling-k2 values must be >= 1; got {args.rolling_k2}")
+    if args.rolling_horizon is not None and args.num_devices > 1:
+        raise ValueError("--rolling-horizon runs on one device (--num-devices 1)")
+    if args.hindsight is not None or args.rolling_horizon is not None:
         try:
             import pyvrp  # noqa: F401
         except ImportError:
-            raise ValueError("--hindsight needs PyVRP: pip install 'jaxvrp[hindsight]'") from None
+            what = "--hindsight" if args.hindsight is not None else "--rolling-horizon"
+            raise ValueError(f"{what} needs PyVRP: pip install 'jaxvrp[hindsight]'") from None
     labels = args.label or [str(r) for r in args.runs]
     if len(labels) != len(args.runs):
         raise ValueError(f"--label needs one name per run ({len(args.runs)}); got {len(labels)}")
@@ -391,6 +424,8 @@ def _evaluate(args) -> int:
         seed=args.seed, expert=expert, samples=args.samples, baselines=not args.no_baselines,
         hindsight_workers=args.workers, hindsight_cache=args.out, labels=labels,
         progress=not args.no_progress, num_devices=args.num_devices,
+        rolling_time=args.rolling_horizon, rolling_k2=tuple(args.rolling_k2),
+        rolling_iterations=args.rolling_iterations,
     )  # fmt: skip
     if args.file:
         result = file_sweep(
@@ -408,8 +443,9 @@ def _evaluate(args) -> int:
 
             base = read_config(run_path(args.runs[0])).env
             env_config = dataclasses.replace(
-                base, num_vehicles=args.vehicles, max_k1=None, max_k2=None
-            )
+                base, num_vehicles=args.vehicles, max_k1=None, max_k2=None,
+                num_customers_range=None, num_vehicles_range=None,
+            )  # fmt: skip
         result = k_sweep(
             args.runs, env_config=env_config, sizes=args.sizes, num_instances=args.instances,
             k2_values=k2_values, hindsight_time=limits, **common,
@@ -425,6 +461,9 @@ def _evaluate(args) -> int:
         "samples": args.samples,
         "baselines": not args.no_baselines,
         "hindsight_s": args.hindsight,
+        "rolling_horizon_s": args.rolling_horizon,
+        "rolling_k2": args.rolling_k2 if args.rolling_horizon is not None else None,
+        "rolling_iterations": args.rolling_iterations,
         "files": [str(f) for f in args.file or []],
         "vehicles": args.vehicles,
         "speed_std": args.speed_std if args.file else None,

@@ -48,7 +48,12 @@ CONFIGS = {
     # the paper's size, defaults everywhere
     "default": EnvConfig(),
 }
-EPISODES = {"static_small": 30, "dynamic_small": 30, "default": 3}
+# The same small dynamic config with the k nearest chosen by lax.top_k (the method of
+# large sizes) instead of the unrolled ranks that small sizes use.
+CONFIGS["dynamic_small_topk"] = CONFIGS["dynamic_small"]
+CONFIGS["static_small_topk"] = CONFIGS["static_small"]  # the tie-heavy instance below
+SELECTION = {"dynamic_small_topk": "top_k", "static_small_topk": "top_k"}
+EPISODES = {"static_small": 30, "dynamic_small": 30, "default": 3, "dynamic_small_topk": 12}
 CASES = [(name, seed) for name, count in EPISODES.items() for seed in range(count)]
 
 
@@ -79,7 +84,7 @@ def traced_once(fn, label: str):
 def compiled(name: str) -> Compiled:
     """The jitted functions of one configuration, built once per test module."""
     config = CONFIGS[name]
-    env = VRPTW(config)
+    env = VRPTW(config, selection=SELECTION.get(name, "auto"))
     m, n = config.num_vehicles, config.num_customers
     return Compiled(
         env=env,
@@ -251,6 +256,7 @@ def test_step_parity_with_reference(name, seed):
 
 
 INTEGER_CASES = [(name, seed) for name in ("static_small", "dynamic_small") for seed in range(10)]
+INTEGER_CASES += [("dynamic_small_topk", seed) for seed in range(4)]
 
 
 @pytest.mark.parametrize(
@@ -271,10 +277,11 @@ def test_parity_episodes_exercise_invalid_actions_and_dynamic_requests():
     assert all(c["steps"] > CONFIGS["static_small"].num_customers // 2 for c in counts)
 
 
-def test_parity_on_a_tie_heavy_instance():
+@pytest.mark.parametrize("selection", ["auto", "top_k"])
+def test_parity_on_a_tie_heavy_instance(selection):
     """Customers stacked on few grid points: distance ties must go to the lower index in
-    both environments, for customers and vehicles."""
-    fns = compiled("static_small")
+    both environments, for customers and vehicles, with either selection method."""
+    fns = compiled("static_small" if selection == "auto" else "static_small_topk")
     cfg = fns.env.config
     n, m = cfg.num_customers, cfg.num_vehicles
     base = jax.device_get(fns.generate(jax.random.key(77)))

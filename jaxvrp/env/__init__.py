@@ -6,7 +6,16 @@ Nothing here imports the policy or training code (the import direction is env <-
 """
 
 from jaxvrp.env.config import EnvConfig
-from jaxvrp.env.constants import DEPOT, EXPIRED, HIDDEN, LATE, PENDING, SERVED, STATUS_NAMES
+from jaxvrp.env.constants import (
+    ABSENT,
+    DEPOT,
+    EXPIRED,
+    HIDDEN,
+    LATE,
+    PENDING,
+    SERVED,
+    STATUS_NAMES,
+)
 from jaxvrp.env.dynamics import VRPTW
 from jaxvrp.env.heuristics import (
     heuristic_policies,
@@ -14,10 +23,12 @@ from jaxvrp.env.heuristics import (
     make_nearest_feasible,
     random_policy,
 )
+from jaxvrp.env.padding import pad_instance
 from jaxvrp.env.rollout import Policy, Trajectory, batch_reset, rollout
 from jaxvrp.env.types import Instance, Observation, State, TimeStep
 
 __all__ = [
+    "ABSENT",
     "DEPOT",
     "EXPIRED",
     "HIDDEN",
@@ -37,6 +48,7 @@ __all__ = [
     "heuristic_policies",
     "make_earliest_due_feasible",
     "make_nearest_feasible",
+    "pad_instance",
     "random_policy",
     "rollout",
 ]

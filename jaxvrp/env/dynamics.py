@@ -9,7 +9,12 @@ import numpy as np
 from jaxvrp.env.config import EnvConfig
 from jaxvrp.env.constants import ABSENT, DEPOT, EXPIRED, HIDDEN, LATE, PENDING, SERVED
 from jaxvrp.env.generator import generate_instance
-from jaxvrp.env.observation import build_observation, node_position, squared_norm
+from jaxvrp.env.observation import (
+    SELECTION_METHODS,
+    build_observation,
+    node_position,
+    squared_norm,
+)
 from jaxvrp.env.padding import check_sizes, present_customers, present_vehicles
 from jaxvrp.env.types import Instance, Observation, State, TimeStep
 
@@ -42,8 +47,16 @@ class VRPTW:
         state, ts = jax.jit(jax.vmap(env.step))(state, node)
     """
 
-    def __init__(self, config: EnvConfig | None = None):
+    def __init__(self, config: EnvConfig | None = None, *, selection: str = "auto"):
+        """`selection`: how the k nearest are chosen, "auto" (by the sizes, measured:
+        `jaxvrp.env.observation.selection_method`), "ranks" or "top_k" (the same
+        observations either way)."""
+        if selection not in ("auto", *SELECTION_METHODS):
+            raise ValueError(
+                f"selection must be one of {('auto', *SELECTION_METHODS)}; got {selection!r}"
+            )
         self.config = config if config is not None else EnvConfig()
+        self.selection = None if selection == "auto" else selection
 
     def __repr__(self) -> str:
         return f"VRPTW({self.config})"
@@ -146,7 +159,7 @@ class VRPTW:
         b2 = _buffer(k2, max_k2, cfg.K2, 1, cfg.num_customers, "max_k2")
         k1 = _as_k(k1, "k1", 0, b1, "max_k1 (or M-1 for a concrete k1)")
         k2 = _as_k(k2, "k2", 1, b2, "max_k2 (or N for a concrete k2)")
-        return build_observation(state, k1, k2, b1, b2)
+        return build_observation(state, k1, k2, b1, b2, self.selection)
 
     def observe_full(self, state: State) -> Observation:
         """The fully observable (expert / critic) view: k1 = M-1, k2 = N."""
@@ -256,7 +269,9 @@ class VRPTW:
         return state, 0.0 - penalty  # not -penalty: no -0.0 rewards
 
     def _timestep(self, state: State, reward: jax.Array, invalid: jax.Array) -> TimeStep:
-        obs = build_observation(state, state.k1, state.k2, self.config.K1, self.config.K2)
+        obs = build_observation(
+            state, state.k1, state.k2, self.config.K1, self.config.K2, self.selection
+        )
         return TimeStep(
             observation=obs,
             reward=jnp.asarray(reward, jnp.float32),

@@ -106,12 +106,18 @@ def _take_rows(table: jax.Array, ids: jax.Array) -> jax.Array:
 
 
 def build_observation(
-    state: State, k1: jax.Array, k2: jax.Array, max_k1: int, max_k2: int
+    state: State,
+    k1: jax.Array,
+    k2: jax.Array,
+    max_k1: int,
+    max_k2: int,
+    method: str | None = None,
 ) -> Observation:
     """The acting vehicle's view with k1 vehicles and k2 customers in static buffers
     of `max_k1` and `max_k2` slots. k1, k2 must already lie in [0, max_k1], [1, max_k2];
     padding customers are never PENDING and padding vehicles are never candidates, so a
-    k above the instance's own size leaves the extra slots empty."""
+    k above the instance's own size leaves the extra slots empty. `method`: of
+    `nearest_slots` (None: by the sizes)."""
     inst = state.instance
     t = state.time
     v = state.vehicle
@@ -120,7 +126,7 @@ def build_observation(
     # Customers: the k2 nearest PENDING ones.
     rel = inst.customer_xy - pos  # [N, 2]
     sq = squared_norm(rel)
-    cust_ids = nearest_slots(sq, state.status == PENDING, k2, max_k2)  # = node ids
+    cust_ids = nearest_slots(sq, state.status == PENDING, k2, max_k2, method)  # = node ids
     table = jnp.concatenate(
         [
             rel,
@@ -140,7 +146,7 @@ def build_observation(
     vrel = node_position(inst, state.vehicle_node) - pos  # [M, 2]
     vsq = squared_norm(vrel)
     others = (jnp.arange(m) != v) & present_vehicles(inst)
-    veh_ids = nearest_slots(vsq, others, k1, max_k1)
+    veh_ids = nearest_slots(vsq, others, k1, max_k1, method)
     vtable = jnp.concatenate(
         [
             vrel,

@@ -74,7 +74,17 @@ def solve_routes(
     solution is feasible (no time warp; an infeasible one is still replayed, and its
     late visits then show in the environment's score)."""
     pyvrp = _pyvrp()
+    # A padded instance (jaxvrp.env.padding) is solved on its own customers and vehicles.
     n, m_count = config.num_customers, config.num_vehicles
+    own_n, own_m = instance.get("num_customers"), instance.get("num_vehicles")
+    m_buf = m_count
+    n = n if own_n is None else int(own_n)
+    m_count = m_count if own_m is None else int(own_m)
+    instance = {k: v for k, v in instance.items() if k not in ("num_customers", "num_vehicles")}
+    instance["customer_xy"] = instance["customer_xy"][:n]
+    instance["speed"] = instance["speed"][:m_count, : n + 1]
+    for name in ("ready", "due", "service", "reveal"):
+        instance[name] = instance[name][:n]
     xy = np.concatenate([instance["depot_xy"][None], instance["customer_xy"]], 0).astype(float)
     dist = np.sqrt(((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1))  # [N+1, N+1]
     speed = np.asarray(instance["speed"], float)  # [M, N+1]
@@ -111,7 +121,7 @@ def solve_routes(
                     profile=profile,
                 )
     result = model.solve(pyvrp.stop.MaxRuntime(time_limit), seed=seed, display=False)
-    routes: list[list[int]] = [[] for _ in range(m_count)]
+    routes: list[list[int]] = [[] for _ in range(m_buf)]
     for route in result.best.routes():
         routes[route.vehicle_type()] = [int(a.idx) + 1 for a in route.schedule() if a.is_client()]
     return routes, bool(result.best.is_feasible())
@@ -205,7 +215,11 @@ def hindsight_reference(
     num = arrays.ready.shape[0]
     jobs = [
         (
-            {f.name: getattr(arrays, f.name)[i] for f in dataclasses.fields(Instance)},
+            {
+                f.name: getattr(arrays, f.name)[i]
+                for f in dataclasses.fields(Instance)
+                if getattr(arrays, f.name) is not None
+            },
             config,
             time_limit,
             seed,
@@ -275,18 +289,24 @@ def cached_hindsight_reference(
 
 
 def _cache_key(instances: Instance, config: EnvConfig, time_limit: float, seed: int) -> str:
-    digest = hashlib.sha256()
-    for leaf in jax.tree.leaves(instances):
-        digest.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
-    import json
-
     settings = {
         "config": dataclasses.asdict(config),
         "time_limit": time_limit,
         "seed": seed,
-        "pyvrp": importlib.metadata.version("pyvrp"),
         "scale": SCALE,
         "prize_scale": PRIZE_SCALE,
     }
+    return fingerprint(instances, settings)
+
+
+def fingerprint(instances: Instance, settings: dict[str, Any]) -> str:
+    """A hex digest of the instances' arrays, `settings` (JSON-able) and PyVRP's
+    version: the key of a cached solve."""
+    import json
+
+    digest = hashlib.sha256()
+    for leaf in jax.tree.leaves(instances):
+        digest.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    settings = {**settings, "pyvrp": importlib.metadata.version("pyvrp")}
     digest.update(json.dumps(settings, sort_keys=True, default=str).encode())
     return digest.hexdigest()

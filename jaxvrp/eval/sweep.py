@@ -34,6 +34,7 @@ meant in training.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -57,6 +58,7 @@ from jaxvrp.train.checkpoint import load_policy, read_config, run_path
 
 EXPERT = "FO expert"
 HINDSIGHT = "hindsight"
+ROLLING = "rolling_horizon"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -287,11 +289,20 @@ def sweep_instances(
     seed: int = 0,
     progress: bool = True,
     num_devices: int = 1,
+    rolling: Any = None,
+    rolling_views: Sequence[View] = (),
+    cache_dir: str | os.PathLike | None = None,
 ) -> SweepResult:
     """The sweep of `policies` (and the expert, the heuristics unless `baselines` is
     False, and a precomputed hindsight result {reward, served, late, expired} [I]) on
     `instances` [I] of `config` at `views` (default `k_grid(config)`). Each method is
     compiled once for the set; `seed` drives sampling (and the random baseline).
+
+    `rolling` (a `jaxvrp.eval.rolling.RollingHorizonPolicy`) adds the rolling-horizon
+    baseline at `rolling_views` (each re-plan on the episode's own view); its results
+    are kept in `cache_dir` when given (one file per view, keyed by the instances, the
+    config and the policy's settings) and reused by a rerun, since its solves take
+    minutes where every other method takes seconds.
 
     With `num_devices` > 1 the instances are split over that many devices
     (`jaxvrp.parallel`; the set padded with copies of its last instance to a multiple
@@ -303,6 +314,8 @@ def sweep_instances(
     views = k_grid(cfg) if views is None else list(views)
     num = int(instances.ready.shape[0])
     parallel.check_device_count(num_devices)
+    if rolling is not None and num_devices > 1:
+        raise ValueError("the rolling-horizon baseline runs on one device (num_devices = 1)")
     place, place_batch = (lambda t: t), (lambda t: t)
     if num_devices > 1:
         mesh = parallel.make_mesh(num_devices)
@@ -341,6 +354,8 @@ def sweep_instances(
     if baselines:  # deterministic except `random`, which samples from `seed`
         for name, h in heuristic_policies(cfg).items():
             jobs.append((name, "baseline", name, lambda _, h=h: h, None, views, 1))
+    if rolling is not None and rolling_views:
+        jobs.append((ROLLING, "baseline", ROLLING, lambda _: rolling, None, list(rolling_views), 1))
 
     rows, rewards, timings, programs = [], {}, [], {}
     total = sum(len(job[5]) for job in jobs)
@@ -355,13 +370,19 @@ def sweep_instances(
             programs[program] = jax.jit(run).lower(params, key, instances, k, k).compile()
         compiled = programs[program]
         compile_s = time.perf_counter() - t0
-        run_s, done = 0.0, {}
+        run_s, done, extra = 0.0, {}, {}
         for view in job_views:
             if (view.k1, view.k2) not in done:
                 k1 = place_batch(jnp.full((batch,), view.k1, jnp.int32))
                 k2 = place_batch(jnp.full((batch,), view.k2, jnp.int32))
                 t0 = time.perf_counter()
-                res = parallel.to_host(compiled(params, key, instances, k1, k2))
+                if label == ROLLING:
+                    run_view = functools.partial(compiled, params, key, instances, k1, k2)
+                    res, extra = _rolling_view(
+                        rolling, cfg, cache_dir, set_name, view, instances, run_view
+                    )
+                else:
+                    res = parallel.to_host(compiled(params, key, instances, k1, k2))
                 res = {name: v[:num] for name, v in res.items()}
                 run_s += time.perf_counter() - t0
                 done[(view.k1, view.k2)] = res
@@ -391,6 +412,7 @@ def sweep_instances(
                 "instances": num,
                 "program": list(programs).index(program),  # runs of one model share one
                 "num_devices": num_devices,
+                **extra,
             }
         )
     bar.close()
@@ -420,6 +442,45 @@ def sweep_instances(
         rows.append(row)
     add_ratios(rows)
     return SweepResult(rows, rewards, timings)
+
+
+def _rolling_view(rolling, config, cache_dir, set_name, view, instances, compute):
+    """The rolling-horizon baseline's per-instance results at one view: from the cache
+    in `cache_dir` when it holds this exact run, else `compute()` (then cached). Returns
+    them with the timing facts of the solves (re-plans, seconds per re-plan)."""
+    from jaxvrp.eval.hindsight import fingerprint
+    from jaxvrp.eval.rolling import replan_stats, reset_replan_stats
+
+    path, key = None, None
+    if cache_dir is not None:
+        settings = {
+            "config": dataclasses.asdict(config),
+            "policy": {f: getattr(rolling, f) for f in ("time_limit", "max_iterations", "seed")},
+            "k": [view.k1, view.k2],
+        }
+        key = fingerprint(instances, settings)
+        num = int(instances.ready.shape[0])
+        name = f"rolling_{set_tag(set_name)}_I{num}_k{view.k1}-{view.k2}_t{rolling.time_limit}.npz"
+        path = Path(cache_dir) / name
+        if path.exists():
+            with np.load(path, allow_pickle=False) as data:
+                if "key" in data and str(data["key"]) == key:
+                    res = {k: data[k] for k in data.files if k not in ("key", "stats")}
+                    stats = data["stats"]
+                    return res, {"replans": int(stats[0]), "seconds_per_replan": float(stats[1]),
+                                 "time_limit_s": rolling.time_limit, "cached": True}  # fmt: skip
+    reset_replan_stats()
+    res = parallel.to_host(compute())
+    stats = replan_stats()
+    extra = {**stats, "time_limit_s": rolling.time_limit, "cached": False}
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        arrays = {k: np.asarray(v) for k, v in res.items()}
+        np.savez(tmp, key=np.asarray(key), stats=np.array([stats["replans"],
+                 stats["seconds_per_replan"]]), **arrays)  # fmt: skip
+        os.replace(tmp, path)
+    return res, extra
 
 
 def set_tag(set_name: str) -> str:
@@ -456,6 +517,11 @@ class SweepSettings:
     seed: int = 12345
     progress: bool = True
     num_devices: int = 1  # devices the instances are split over (`sweep_instances`)
+    # The rolling-horizon baseline (`jaxvrp.eval.rolling`): seconds per re-plan (None =
+    # not run), at the full view and at k1 = M-1 with each of `rolling_k2`.
+    rolling_time: float | None = None
+    rolling_k2: tuple[int, ...] = (20,)
+    rolling_iterations: int | None = None
 
     @classmethod
     def create(cls, runs, labels=None, expert=None, **kw) -> SweepSettings:
@@ -513,10 +579,23 @@ def sweep_set(
              "invalid_actions": int(np.sum(hs["invalid"])), "late": int(np.sum(hs["late"])),
              "infeasible_plans": int(np.sum(~np.asarray(hs["feasible"])))}
         )  # fmt: skip
+    rolling, rolling_views = None, []
+    if settings.rolling_time is not None:
+        from jaxvrp.eval.rolling import RollingHorizonPolicy
+
+        full = dataclasses.replace(config, max_k1=None, max_k2=None)
+        rolling = RollingHorizonPolicy(
+            full, time_limit=settings.rolling_time, max_iterations=settings.rolling_iterations,
+            workers=settings.hindsight_workers,
+        )  # fmt: skip
+        m, n = config.num_vehicles, config.num_customers
+        rolling_views = [View("full", m - 1, n)]
+        rolling_views += [View("k2", m - 1, k) for k in sorted(set(settings.rolling_k2)) if k < n]
     result = sweep_instances(
         set_name, config, instances, loaded, ref, views=views, samples=settings.samples,
         baselines=settings.baselines, hindsight=hs, seed=settings.seed,
-        progress=settings.progress, num_devices=settings.num_devices,
+        progress=settings.progress, num_devices=settings.num_devices, rolling=rolling,
+        rolling_views=rolling_views, cache_dir=settings.hindsight_cache,
     )  # fmt: skip
     return SweepResult(result.rows, result.rewards, timings + result.timings)
 
@@ -548,6 +627,7 @@ def k_sweep(
     labels: Sequence[str] | None = None,
     progress: bool = True,
     num_devices: int = 1,
+    **rolling,
 ) -> SweepResult:
     """The full protocol of SPEC section 6 for trained `runs` (directories or shipped
     names): for each problem size N in `sizes`, `num_instances` instances of the
@@ -558,13 +638,16 @@ def k_sweep(
     instance, or {N: seconds}), kept in (and reused from) `hindsight_cache`, a folder,
     when given. Sets are named "N=50, M=10". With `num_devices` > 1 each set's
     instances are split over that many devices (the same results, see
-    `sweep_instances`)."""
+    `sweep_instances`). `rolling_time`, `rolling_k2`, `rolling_iterations` add the
+    rolling-horizon baseline (`SweepSettings`). A run trained on mixed sizes is swept
+    at the fixed sizes asked for (its size ranges are not part of the sets)."""
     settings = SweepSettings.create(
         runs, labels, expert, samples=samples, baselines=baselines,
         hindsight_workers=hindsight_workers, hindsight_cache=hindsight_cache, seed=seed,
-        progress=progress, num_devices=num_devices,
+        progress=progress, num_devices=num_devices, **rolling,
     )  # fmt: skip
     base = env_config if env_config is not None else read_config(run_path(runs[0])).env
+    base = dataclasses.replace(base, num_customers_range=None, num_vehicles_range=None)
     results = []
     for size in sizes:
         if not (isinstance(size, int) and size >= 1):
@@ -598,6 +681,7 @@ def file_sweep(
     labels: Sequence[str] | None = None,
     progress: bool = True,
     num_devices: int = 1,
+    **rolling,
 ) -> SweepResult:
     """The sweep on instance files (`jaxvrp.read_instance`: Solomon or VRPLIB), one set
     per file named by its stem, each a single instance with `num_vehicles` vehicles
@@ -608,7 +692,7 @@ def file_sweep(
     settings = SweepSettings.create(
         runs, labels, expert, samples=samples, baselines=baselines,
         hindsight_workers=hindsight_workers, hindsight_cache=hindsight_cache, seed=seed,
-        progress=progress, num_devices=num_devices,
+        progress=progress, num_devices=num_devices, **rolling,
     )  # fmt: skip
     names = [Path(p).stem for p in paths]
     if len(set(names)) != len(names):

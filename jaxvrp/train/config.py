@@ -19,6 +19,7 @@ PRESETS = ("cpu", "paper")
 # used without naming it: a stored config that lacks one of them still loads, as it ran.
 ADDED_FIELDS: dict[str, Any] = {"lr_schedule": "constant", "num_devices": 1}
 ADDED_MODEL_FIELDS: dict[str, Any] = {"matmul_dtype": "float32"}
+ADDED_ENV_FIELDS: dict[str, Any] = {"num_customers_range": None, "num_vehicles_range": None}
 
 
 def _check(ok: bool, field: str, allowed: str, value: object) -> None:
@@ -224,7 +225,10 @@ class TrainConfig:
         if not isinstance(data, dict):
             raise ValueError(f"a TrainConfig must be a JSON object; got {type(data).__name__}")
         fields = {**ADDED_FIELDS, **data}
-        fields["env"] = _dataclass_from(EnvConfig, fields.get("env", {}))
+        env = fields.get("env", {})
+        if isinstance(env, dict):
+            env = {**ADDED_ENV_FIELDS, **env}
+        fields["env"] = _dataclass_from(EnvConfig, env)
         model = fields.get("model", {})
         if isinstance(model, dict):
             model = {**ADDED_MODEL_FIELDS, **model}
