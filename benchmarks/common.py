@@ -110,10 +110,13 @@ def _worker(script: str, setup: str, extra_args: list[str], core: str | None = N
     return cmd, env
 
 
-def run_worker(script: str, setup: str, extra_args: list[str]) -> dict:
+def run_worker(script: str, setup: str, extra_args: list[str], src: str | None = None) -> dict:
     """Runs `script --worker SETUP ...` in a fresh process with that setup's core
-    pinning and XLA flags; returns the JSON it prints on its last line."""
+    pinning and XLA flags (and with the jaxvrp checkout `src` first on its path, to
+    measure other code in the same run); returns the JSON it prints on its last line."""
     cmd, env = _worker(script, setup, extra_args)
+    if src is not None:
+        env["PYTHONPATH"] = os.pathsep.join([src, env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         raise RuntimeError(f"worker {setup} failed:\n{proc.stderr[-4000:]}")

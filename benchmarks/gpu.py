@@ -53,8 +53,8 @@ def parts(reduced: bool, out: Path) -> list[tuple[str, list[str], float]]:
                          "--hindsight-time", "0", "--no-baselines", *o], 240),
         ]  # fmt: skip
     return [
-        ("env", [py, f"{HERE}/env_throughput.py", "--setups", "2-threads", "--repeats", "5", *o],
-         45),
+        ("env", [py, f"{HERE}/env_throughput.py", "--setups", "2-threads", "--repeats", "5",
+                 "--sizes", "50", "100", "--batch", "512", *o], 45),
         ("policy", [py, f"{HERE}/policy_throughput.py", "--widths", "default", "--train-widths",
                     "default", "--train-batch-transformer", "512", "--repeats", "3",
                     "--budget-s", "2", *o], 75),
@@ -100,8 +100,6 @@ def headlines(out: Path, fresh: set[str]) -> list[list]:
     rows: list[list] = []
     env = _load(out, "env_throughput") if "env" in fresh else None
     for r in (env or {}).get("rows", []):
-        rows.append(["env", f"step N={r['N']} {r['view']}, inst-steps/s",
-                     r.get("step_instance_steps_per_s")])  # fmt: skip
         rows.append(["env", f"rollout N={r['N']} {r['view']}, inst-steps/s",
                      r.get("rollout_instance_steps_per_s")])  # fmt: skip
     pol = _load(out, "policy_throughput") if "policy" in fresh else None

@@ -346,6 +346,14 @@ def _evaluate_parser(sub):
         help="fleet size M (default: the first run's training fleet; 10 for --file)",
     )
     p.add_argument("--speed-std", type=float, default=0.0, help="travel noise for --file")
+    p.add_argument(
+        "--buffers",
+        type=int,
+        nargs=2,
+        metavar=("N", "M"),
+        help="pad every set into buffers of N customers and M vehicles: one compiled program "
+        "per method for all sizes (the same results)",
+    )
     p.add_argument("--label", nargs="+", help="names of the runs in tables and plots")
     p.add_argument(
         "--num-devices",
@@ -426,6 +434,7 @@ def _evaluate(args) -> int:
         progress=not args.no_progress, num_devices=args.num_devices,
         rolling_time=args.rolling_horizon, rolling_k2=tuple(args.rolling_k2),
         rolling_iterations=args.rolling_iterations,
+        buffers=None if args.buffers is None else tuple(args.buffers),
     )  # fmt: skip
     if args.file:
         result = file_sweep(
@@ -464,6 +473,7 @@ def _evaluate(args) -> int:
         "rolling_horizon_s": args.rolling_horizon,
         "rolling_k2": args.rolling_k2 if args.rolling_horizon is not None else None,
         "rolling_iterations": args.rolling_iterations,
+        "buffers": args.buffers,
         "files": [str(f) for f in args.file or []],
         "vehicles": args.vehicles,
         "speed_std": args.speed_std if args.file else None,

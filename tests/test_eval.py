@@ -295,6 +295,16 @@ def test_read_instance_maps_a_file_onto_the_environment(tmp_path, text):
     speed = np.asarray(noisy.speed)
     assert speed.shape == (4, 4) and np.all(speed >= 0.1) and speed.std() > 0.05
 
+    # Padded into larger buffers: the same first decision and outcome.
+    big, padded = read_instance(path, num_vehicles=4, buffers=(7, 6))
+    assert (big.num_customers, big.num_vehicles, big.horizon) == (7, 6, 200.0)
+    assert (int(padded.num_customers), int(padded.num_vehicles)) == (3, 4)
+    state, _ = VRPTW(big).init(padded, 5, 7)
+    state, ts = VRPTW(big).step(state, 1)
+    assert float(ts.reward) == 1.0 and float(state.vehicle_avail[0]) == 30.0
+    with pytest.raises(ValueError, match="smaller than the instance"):
+        read_instance(path, num_vehicles=4, buffers=(2, 6))
+
 
 # (file name, text, the error it must raise): each a file the environment cannot take.
 MALFORMED = [

@@ -19,6 +19,7 @@ import pytest
 from jaxvrp import ABSENT, VRPTW, EnvConfig, batch_reset, pad_instance, random_policy, rollout
 from jaxvrp.env.reference import ReferenceEnv
 from jaxvrp.env.rollout import episode_outcomes
+from jaxvrp.eval.sweep import View, sweep_instances
 
 SMALL = EnvConfig(num_customers=9, num_vehicles=3, dynamic_ratio=0.5, speed_factors=(0.6, 1.0, 1.5))
 BIG = EnvConfig(num_customers=14, num_vehicles=5, dynamic_ratio=0.5)  # the buffers
@@ -205,3 +206,28 @@ def test_sizes_and_ranges_are_checked():
         pad_instance(VRPTW(SMALL).generate(jax.random.key(0)), 8, 5)
     with pytest.raises(ValueError, match="already padded"):
         pad_instance(inst.replace(num_customers=jnp.asarray(3)), 20, 5)
+
+
+def test_a_sweep_padded_into_one_pair_of_buffers_compiles_once_and_scores_the_same():
+    """Two sets of different sizes padded into the same buffers: the second reuses the
+    first's compiled programs, and the padded sweep's per-instance rewards equal those of
+    the unpadded sweep."""
+    buffers = EnvConfig(num_customers=8, num_vehicles=3)
+    timings = []
+    for i, (n, m) in enumerate(((5, 2), (7, 3))):
+        cfg = EnvConfig(num_customers=n, num_vehicles=m)
+        instances = jax.vmap(VRPTW(cfg).generate)(jax.random.split(jax.random.key(i), 6))
+        views = [View("k2", m - 1, 3)]
+        pad = jax.vmap(lambda x: pad_instance(x, 8, 3))(instances)
+        padded = sweep_instances(
+            f"set{i}", buffers, pad, [], views=views, progress=False, set_sizes=(n, m)
+        )
+        assert {(r["N"], r["M"]) for r in padded.rows} == {(n, m)}
+        timings.append(padded.timings)
+        if i == 0:
+            plain = sweep_instances(f"set{i}", cfg, instances, [], views=views, progress=False)
+            assert plain.rewards.keys() == padded.rewards.keys()
+            for key, rewards in plain.rewards.items():
+                np.testing.assert_array_equal(padded.rewards[key], rewards, err_msg=str(key))
+    assert [t["program"] for t in timings[0]] == [t["program"] for t in timings[1]]
+    assert all(t["compile_s"] < 0.5 for t in timings[1]), "the second set recompiled"

@@ -21,6 +21,7 @@ non-Euclidean VRPLIB distances, ...) stops with a `ValueError` naming the file.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from pathlib import Path
@@ -50,12 +51,17 @@ def read_instance(
     num_vehicles: int,
     speed_std: float = 0.0,
     key: jax.Array | None = None,
+    buffers: tuple[int, int] | None = None,
     **config_overrides,
 ) -> tuple[EnvConfig, Instance]:
     """(env_config, instance) of a Solomon or VRPLIB VRPTW file (module docstring for the
     mapping). `config_overrides` set other `EnvConfig` fields (price, penalty, ...).
-    A missing, malformed or unrepresentable file raises `ValueError` naming the file and
-    what is wrong; so does `speed_std` > 0 without a `key`."""
+    `buffers` (N, M): the instance padded into buffers of N customers and M vehicles
+    (`jaxvrp.env.padding`; the file's n <= N and `num_vehicles` <= M), with the config's
+    N and M those buffers, so that files of different sizes and generated instances
+    share one compiled program. A missing, malformed or unrepresentable file raises
+    `ValueError` naming the file and what is wrong; so does `speed_std` > 0 without a
+    `key`, or buffers smaller than the file."""
     import vrplib
 
     path = Path(path)
@@ -174,4 +180,18 @@ def read_instance(
         reveal=jnp.zeros((n,), jnp.float32),
         speed=f32(speed),
     )
+    if buffers is not None:
+        ok = isinstance(buffers, (tuple, list)) and len(buffers) == 2
+        if not ok or not all(isinstance(b, int) and not isinstance(b, bool) for b in buffers):
+            raise ValueError(f"buffers must be a pair of ints (N, M); got {buffers!r}")
+        n_buf, m_buf = buffers
+        if n_buf < n or m_buf < num_vehicles:
+            raise ValueError(
+                f"{path}: buffers (N, M) = {tuple(buffers)} are smaller than the instance "
+                f"({n} customers, {num_vehicles} vehicles)"
+            )
+        from jaxvrp.env.padding import pad_instance
+
+        instance = pad_instance(instance, n_buf, m_buf)
+        config = dataclasses.replace(config, num_customers=n_buf, num_vehicles=m_buf)
     return config, instance

@@ -23,10 +23,9 @@ from jaxvrp.env.padding import present_vehicles
 from jaxvrp.env.types import Instance, Observation, State
 
 SELECTION_METHODS = ("ranks", "top_k")
-# "ranks" while C <= RANKS_MAX_CANDIDATES, or C <= RANKS_MAX_FULL with S > C / 2 (a
-# near-full view, where top-k is a whole sort): the crossovers measured on XLA:CPU.
+# "ranks" while C <= RANKS_MAX_CANDIDATES (the crossover measured on XLA:CPU), so the
+# unrolled part of a program never exceeds that many candidates.
 RANKS_MAX_CANDIDATES = 128
-RANKS_MAX_FULL = 256
 
 
 def node_position(instance: Instance, node: jax.Array) -> jax.Array:
@@ -69,10 +68,8 @@ def slot_ids(rank: jax.Array, k: jax.Array, num_slots: int) -> jax.Array:
 def selection_method(num_candidates: int, num_slots: int) -> str:
     """The faster exact method for S = `num_slots` nearest of C = `num_candidates`
     (static sizes): "ranks" for small C, else "top_k" (module docstring)."""
-    c, s = num_candidates, num_slots
-    if c <= RANKS_MAX_CANDIDATES or (c <= RANKS_MAX_FULL and 2 * s > c):
-        return "ranks"
-    return "top_k"
+    del num_slots  # measured: the crossover depends on C alone, near 100-200 for any S
+    return "ranks" if num_candidates <= RANKS_MAX_CANDIDATES else "top_k"
 
 
 def nearest_slots(

@@ -265,6 +265,11 @@ def summarise(res: dict[str, np.ndarray]) -> dict[str, float]:
     return row
 
 
+# Compiled evaluators by (buffers' config, method, samples, batch, devices, the instances'
+# pytree: padded or not): see `sweep_instances`.
+_PROGRAMS: dict[tuple, Any] = {}
+
+
 @dataclasses.dataclass
 class SweepResult:
     """Rows (one per problem set, method and view) and the per-instance rewards behind
@@ -292,6 +297,7 @@ def sweep_instances(
     rolling: Any = None,
     rolling_views: Sequence[View] = (),
     cache_dir: str | os.PathLike | None = None,
+    set_sizes: tuple[int, int] | None = None,
 ) -> SweepResult:
     """The sweep of `policies` (and the expert, the heuristics unless `baselines` is
     False, and a precomputed hindsight result {reward, served, late, expired} [I]) on
@@ -303,6 +309,11 @@ def sweep_instances(
     are kept in `cache_dir` when given (one file per view, keyed by the instances, the
     config and the policy's settings) and reused by a rerun, since its solves take
     minutes where every other method takes seconds.
+
+    `set_sizes` (n, m): the instances are padded into `config`'s buffers (N, M) and are
+    of size n, m (`jaxvrp.env.padding`); rows then name the set's own sizes. Compiled
+    programs are kept across calls (keyed by the buffers, the method and the batch),
+    so sets of any sizes padded into the same buffers share them.
 
     With `num_devices` > 1 the instances are split over that many devices
     (`jaxvrp.parallel`; the set padded with copies of its last instance to a multiple
@@ -327,7 +338,7 @@ def sweep_instances(
         place_batch = lambda t: parallel.put_batch(t, mesh)  # noqa: E731
         instances = place_batch(instances)
     batch = int(instances.ready.shape[0])
-    m, n = cfg.num_vehicles, cfg.num_customers
+    n, m = (cfg.num_customers, cfg.num_vehicles) if set_sizes is None else set_sizes
     key = jax.random.key(seed)
     greedy = samples == 1
     # (label, kind, program key, builder, params, views, samples)
@@ -355,9 +366,10 @@ def sweep_instances(
         for name, h in heuristic_policies(cfg).items():
             jobs.append((name, "baseline", name, lambda _, h=h: h, None, views, 1))
     if rolling is not None and rolling_views:
-        jobs.append((ROLLING, "baseline", ROLLING, lambda _: rolling, None, list(rolling_views), 1))
+        program = (ROLLING, rolling)
+        jobs.append((ROLLING, "baseline", program, lambda _: rolling, None, list(rolling_views), 1))
 
-    rows, rewards, timings, programs = [], {}, [], {}
+    rows, rewards, timings = [], {}, []
     total = sum(len(job[5]) for job in jobs)
     bar = tqdm(total=total, desc=f"sweep {set_name}", unit="view", disable=not progress)
     key = place(key)
@@ -365,10 +377,11 @@ def sweep_instances(
         params = place(params)
         k = place_batch(jnp.zeros((batch,), jnp.int32))
         t0 = time.perf_counter()
-        if program not in programs:  # one compile per model and set, shared by its runs
+        program = (cfg, program, job_samples, batch, num_devices, jax.tree.structure(instances))
+        if program not in _PROGRAMS:  # one compile per model and buffers, shared by runs
             run = make_evaluator(env, build, job_samples)
-            programs[program] = jax.jit(run).lower(params, key, instances, k, k).compile()
-        compiled = programs[program]
+            _PROGRAMS[program] = jax.jit(run).lower(params, key, instances, k, k).compile()
+        compiled = _PROGRAMS[program]
         compile_s = time.perf_counter() - t0
         run_s, done, extra = 0.0, {}, {}
         for view in job_views:
@@ -410,7 +423,7 @@ def sweep_instances(
                 "run_s": run_s,
                 "views_run": len(done),
                 "instances": num,
-                "program": list(programs).index(program),  # runs of one model share one
+                "program": list(_PROGRAMS).index(program),  # runs of one model share one
                 "num_devices": num_devices,
                 **extra,
             }
@@ -522,6 +535,9 @@ class SweepSettings:
     rolling_time: float | None = None
     rolling_k2: tuple[int, ...] = (20,)
     rolling_iterations: int | None = None
+    # Pad every set into buffers of (N, M) (`jaxvrp.env.padding`): one compiled program
+    # per method for sets of any sizes up to them. None = each set in its own sizes.
+    buffers: tuple[int, int] | None = None
 
     @classmethod
     def create(cls, runs, labels=None, expert=None, **kw) -> SweepSettings:
@@ -551,7 +567,23 @@ def sweep_set(
     hindsight_time: float | None,
 ) -> SweepResult:
     """One set of a sweep: the runs, the expert, the baselines and (with
-    `hindsight_time`) the hindsight reference, cached in `settings.hindsight_cache`."""
+    `hindsight_time`) the hindsight reference, cached in `settings.hindsight_cache`.
+    With `settings.buffers` the set's instances are padded into them first."""
+    set_sizes, pad_tag = None, ""
+    views = list(views)
+    if settings.buffers is not None:
+        n_buf, m_buf = settings.buffers
+        n, m = config.num_customers, config.num_vehicles
+        if n > n_buf or m > m_buf:
+            raise ValueError(
+                f"buffers (N, M) = {settings.buffers} are smaller than the set {set_name} "
+                f"({n} customers, {m} vehicles)"
+            )
+        from jaxvrp.env.padding import pad_instance
+
+        set_sizes, pad_tag = (n, m), f"_buf{n_buf}-{m_buf}"
+        config = dataclasses.replace(config, num_customers=n_buf, num_vehicles=m_buf)
+        instances = jax.vmap(lambda i: pad_instance(i, n_buf, m_buf))(instances)
     loaded = [
         load_for(r, config, lab) for r, lab in zip(settings.runs, settings.labels, strict=True)
     ]
@@ -564,7 +596,10 @@ def sweep_set(
         t0 = time.perf_counter()
         cache = None
         if settings.hindsight_cache is not None:
-            name = f"hindsight_{set_tag(set_name)}_I{num}_s{settings.seed}_t{hindsight_time}.npz"
+            name = (
+                f"hindsight_{set_tag(set_name)}{pad_tag}_I{num}_s{settings.seed}"
+                f"_t{hindsight_time}.npz"
+            )
             cache = Path(settings.hindsight_cache) / name
         hs = cached_hindsight_reference(
             cache, config, instances, hindsight_time, workers=settings.hindsight_workers,
@@ -588,14 +623,14 @@ def sweep_set(
             full, time_limit=settings.rolling_time, max_iterations=settings.rolling_iterations,
             workers=settings.hindsight_workers,
         )  # fmt: skip
-        m, n = config.num_vehicles, config.num_customers
+        n, m = (config.num_customers, config.num_vehicles) if set_sizes is None else set_sizes
         rolling_views = [View("full", m - 1, n)]
         rolling_views += [View("k2", m - 1, k) for k in sorted(set(settings.rolling_k2)) if k < n]
     result = sweep_instances(
         set_name, config, instances, loaded, ref, views=views, samples=settings.samples,
         baselines=settings.baselines, hindsight=hs, seed=settings.seed,
         progress=settings.progress, num_devices=settings.num_devices, rolling=rolling,
-        rolling_views=rolling_views, cache_dir=settings.hindsight_cache,
+        rolling_views=rolling_views, cache_dir=settings.hindsight_cache, set_sizes=set_sizes,
     )  # fmt: skip
     return SweepResult(result.rows, result.rewards, timings + result.timings)
 
@@ -639,8 +674,10 @@ def k_sweep(
     when given. Sets are named "N=50, M=10". With `num_devices` > 1 each set's
     instances are split over that many devices (the same results, see
     `sweep_instances`). `rolling_time`, `rolling_k2`, `rolling_iterations` add the
-    rolling-horizon baseline (`SweepSettings`). A run trained on mixed sizes is swept
-    at the fixed sizes asked for (its size ranges are not part of the sets)."""
+    rolling-horizon baseline, and `buffers` (N, M) pads every set into one pair of
+    buffers, so each method compiles once for all sizes (`SweepSettings`). A run trained
+    on mixed sizes is swept at the fixed sizes asked for (its size ranges are not part of
+    the sets)."""
     settings = SweepSettings.create(
         runs, labels, expert, samples=samples, baselines=baselines,
         hindsight_workers=hindsight_workers, hindsight_cache=hindsight_cache, seed=seed,
