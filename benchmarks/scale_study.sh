@@ -3,10 +3,13 @@
 # at the harder settings and on mixed sizes, then their evaluation. Each part can be run
 # alone; every command continues where it stopped when run again (--resume).
 #
-#   bash benchmarks/scale_study.sh widths    # FO experts at N = 50, M = 5: width 32 / 64 / 128
-#   bash benchmarks/scale_study.sh experts   # FO experts at N = 100, M = 10 and mixed sizes
-#   bash benchmarks/scale_study.sh mixed     # MACOPO PO policy on mixed sizes (k2 ~ U(10, 50))
-#   bash benchmarks/scale_study.sh pairs     # MACOPO / MAPG at k2 = 20, three seeds, two settings
+#   bash benchmarks/scale_study.sh widths       # FO experts at N = 50, M = 5: width 32 / 64 / 128
+#   bash benchmarks/scale_study.sh experts      # FO experts at N = 100, M = 10 and on mixed sizes
+#   bash benchmarks/scale_study.sh mixed        # MACOPO PO policy on mixed sizes, k2 ~ U(10, 50)
+#   bash benchmarks/scale_study.sh transformer  # the transformer variant against fast, N = 20
+#   bash benchmarks/scale_study.sh pairs        # MACOPO / MAPG at k2 = 20, three seeds, two settings
+#   bash benchmarks/scale_study.sh ablation     # MACOPO with beta1 held against the cross-entropy
+#   bash benchmarks/scale_study.sh all          # every part, in this order
 #
 # RUNS (default runs/scale) holds the run directories. On a 2-core CPU every run uses the
 # two host devices (--num-devices 2); wall times are in each run's metrics.jsonl.
@@ -34,10 +37,61 @@ widths() {
     --model.embed-dim 128 --model.ff-dim 256
 }
 
+# The model of every later run: the cpu preset's (width 32, which the width study keeps).
+MIXED=(--env.num-customers 100 --env.num-vehicles 25 --env.num-customers-range 20 100
+  --env.num-vehicles-range 3 25)
+
+experts() {
+  train "$RUNS/expert-n100" --stage expert --env.num-customers 100 --env.num-vehicles 10 \
+    --seed 0 --iterations 3000
+  train "$RUNS/expert-mixed" --stage expert "${MIXED[@]}" --seed 0 --iterations 3000
+}
+
+mixed() {  # k1 = M-1 of each instance (clamped), k2 ~ U(10, 50) clamped to its n
+  train "$RUNS/macopo-mixed-k2" --stage macopo --expert "$RUNS/expert-mixed" "${MIXED[@]}" \
+    --k1-range 24 24 --k2-range 10 50 --seed 1 --iterations 1500
+}
+
+transformer() {  # the same budget in instances for both variants, at N = 20, M = 4
+  local small=(--stage expert --env.num-customers 20 --env.num-vehicles 4 --seed 0 --iterations 1500)
+  train "$RUNS/small-fast" "${small[@]}" --model.variant fast
+  train "$RUNS/small-transformer" "${small[@]}" --model.variant transformer
+}
+
+pairs() {  # MACOPO against MAPG at k2 = 20 (k1 = M-1) where the view costs the most
+  for seed in 1 2 3; do
+    for setting in m5 n100; do
+      if [ "$setting" = m5 ]; then
+        env=(--env.num-customers 50 --env.num-vehicles 5 --k1-range 4 4); expert="${EXPERT_M5:-$RUNS/expert-m5-d32}"
+      else
+        env=(--env.num-customers 100 --env.num-vehicles 10 --k1-range 9 9); expert="$RUNS/expert-n100"
+      fi
+      train "$RUNS/macopo-$setting-k20-s$seed" --stage macopo --expert "$expert" "${env[@]}" \
+        --k2-range 20 20 --seed "$seed" --iterations 800
+      train "$RUNS/mapg-$setting-k20-s$seed" --stage mapg "${env[@]}" --k2-range 20 20 \
+        --seed "$seed" --iterations 800
+    done
+  done
+}
+
+ablation() {  # the literal eq. 19: beta1 held against H(mu~ || pi) instead of KL
+  for seed in 1 2 3; do
+    train "$RUNS/macopo-ce-m5-k20-s$seed" --stage macopo --expert "${EXPERT_M5:-$RUNS/expert-m5-d32}" \
+      --env.num-customers 50 --env.num-vehicles 5 --k1-range 4 4 --k2-range 20 20 \
+      --divergence cross_entropy --seed "$seed" --iterations 800
+  done
+}
+
 case "${1:-}" in
   widths) widths ;;
+  experts) experts ;;
+  mixed) mixed ;;
+  transformer) transformer ;;
+  pairs) pairs ;;
+  ablation) ablation ;;
+  all) widths; experts; mixed; transformer; pairs; ablation ;;
   *)
-    echo "usage: $0 widths" >&2
+    echo "usage: $0 widths|experts|mixed|transformer|pairs|ablation|all" >&2
     exit 2
     ;;
 esac
