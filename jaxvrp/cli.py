@@ -343,7 +343,17 @@ def _evaluate_parser(sub):
     p.add_argument(
         "--vehicles",
         type=int,
-        help="fleet size M (default: the first run's training fleet; 10 for --file)",
+        nargs="+",
+        metavar="M",
+        help="fleet size M, one value or one per size (default: the first run's training "
+        "fleet; 10 for --file)",
+    )
+    p.add_argument(
+        "--views",
+        nargs="+",
+        metavar="K1:K2",
+        help="evaluate these views instead of the grid (k1 clipped to M-1, k2 to N per "
+        "size): for large sizes, where the grid has M-1 views on its k1 axis",
     )
     p.add_argument("--speed-std", type=float, default=0.0, help="travel noise for --file")
     p.add_argument(
@@ -366,7 +376,6 @@ def _evaluate_parser(sub):
 
 
 def _evaluate(args) -> int:
-    import dataclasses
     import time
 
     import jax
@@ -378,7 +387,7 @@ def _evaluate(args) -> int:
         ("--instances", args.instances, 1),
         ("--samples", args.samples, 1),
         ("--workers", args.workers, 1),
-        ("--vehicles", 1 if args.vehicles is None else args.vehicles, 1),
+        ("--vehicles", 1 if args.vehicles is None else min(args.vehicles), 1),
         ("--num-devices", args.num_devices, 1),
     ):
         if value < lo:
@@ -390,6 +399,27 @@ def _evaluate(args) -> int:
         check_device_count(args.num_devices)
     if args.out.exists() and not args.out.is_dir():
         raise ValueError(f"--out {args.out} is a file, not a folder")
+    views = None
+    if args.views is not None:
+        try:
+            views = [tuple(int(x) for x in v.split(":")) for v in args.views]
+        except ValueError:
+            views = []
+        if not views or any(len(v) != 2 or v[0] < 0 or v[1] < 1 for v in views):
+            raise ValueError(f"--views takes K1:K2 pairs with K1 >= 0, K2 >= 1; got {args.views}")
+    fleets = None
+    if args.vehicles is not None:
+        if args.file and len(args.vehicles) != 1:
+            raise ValueError("--vehicles takes one value with --file")
+        if len(args.vehicles) == 1:
+            fleets = {n: args.vehicles[0] for n in args.sizes}
+        elif len(args.vehicles) == len(args.sizes):
+            fleets = dict(zip(args.sizes, args.vehicles, strict=True))
+        else:
+            raise ValueError(
+                f"--vehicles takes one value or one per size ({len(args.sizes)}); "
+                f"got {len(args.vehicles)}"
+            )
     if args.speed_std != 0.0 and not args.file:
         raise ValueError("--speed-std is for --file (generated instances draw their own speeds)")
     limits = None
@@ -438,7 +468,8 @@ def _evaluate(args) -> int:
     )  # fmt: skip
     if args.file:
         result = file_sweep(
-            args.runs, args.file, args.vehicles or 10, speed_std=args.speed_std,
+            args.runs, args.file, args.vehicles[0] if args.vehicles else 10,
+            speed_std=args.speed_std,
             k2_values=args.k2, hindsight_time=None if limits is None else args.hindsight[0],
             **common,
         )  # fmt: skip
@@ -446,18 +477,9 @@ def _evaluate(args) -> int:
         k2_values = None
         if args.k2 is not None:
             k2_values = {n: [k for k in args.k2 if k <= n] for n in args.sizes}
-        env_config = None
-        if args.vehicles is not None:
-            from jaxvrp.train.checkpoint import read_config, run_path
-
-            base = read_config(run_path(args.runs[0])).env
-            env_config = dataclasses.replace(
-                base, num_vehicles=args.vehicles, max_k1=None, max_k2=None,
-                num_customers_range=None, num_vehicles_range=None,
-            )  # fmt: skip
         result = k_sweep(
-            args.runs, env_config=env_config, sizes=args.sizes, num_instances=args.instances,
-            k2_values=k2_values, hindsight_time=limits, **common,
+            args.runs, sizes=args.sizes, num_instances=args.instances, k2_values=k2_values,
+            hindsight_time=limits, vehicles=fleets, views=views, **common,
         )  # fmt: skip
     settings = {
         "runs": [str(r) for r in args.runs],
@@ -476,6 +498,7 @@ def _evaluate(args) -> int:
         "buffers": args.buffers,
         "files": [str(f) for f in args.file or []],
         "vehicles": args.vehicles,
+        "views": args.views,
         "speed_std": args.speed_std if args.file else None,
         "device": f"{jax.devices()[0].platform} x{jax.local_device_count()}",
         "num_devices": args.num_devices,

@@ -64,7 +64,8 @@ ROLLING = "rolling_horizon"
 @dataclasses.dataclass(frozen=True)
 class View:
     """One point of the grid: `axis` "k1" (k1 varies, k2 = N), "k2" (k2 varies,
-    k1 = M-1) or "full" (the FO expert and the hindsight reference)."""
+    k1 = M-1), "full" (the FO expert and the hindsight reference) or "view" (a view
+    asked for by name, outside the grid)."""
 
     axis: str
     k1: int
@@ -662,6 +663,8 @@ def k_sweep(
     labels: Sequence[str] | None = None,
     progress: bool = True,
     num_devices: int = 1,
+    vehicles: dict[int, int] | None = None,
+    views: Sequence[tuple[int, int]] | None = None,
     **rolling,
 ) -> SweepResult:
     """The full protocol of SPEC section 6 for trained `runs` (directories or shipped
@@ -677,7 +680,10 @@ def k_sweep(
     rolling-horizon baseline, and `buffers` (N, M) pads every set into one pair of
     buffers, so each method compiles once for all sizes (`SweepSettings`). A run trained
     on mixed sizes is swept at the fixed sizes asked for (its size ranges are not part of
-    the sets)."""
+    the sets). `vehicles` {N: M} sets the fleet per size (default: the base config's).
+    `views` [(k1, k2), ...] replaces the grid with these views (axis "view"; k1 clipped
+    to M-1 and k2 to N for each size), for large sizes where the grid's M-1 views of the
+    k1 axis are too many."""
     settings = SweepSettings.create(
         runs, labels, expert, samples=samples, baselines=baselines,
         hindsight_workers=hindsight_workers, hindsight_cache=hindsight_cache, seed=seed,
@@ -689,14 +695,22 @@ def k_sweep(
     for size in sizes:
         if not (isinstance(size, int) and size >= 1):
             raise ValueError(f"sizes must be ints >= 1 (customers per instance); got {size!r}")
-        cfg = dataclasses.replace(base, num_customers=size, max_k1=None, max_k2=None)
+        fleet = base.num_vehicles if vehicles is None else vehicles.get(size, base.num_vehicles)
+        cfg = dataclasses.replace(
+            base, num_customers=size, num_vehicles=fleet, max_k1=None, max_k2=None
+        )
         ks = None if k2_values is None else k2_values.get(size)
         if ks is not None and not ks:
             raise ValueError(f"no k2 value of the grid is within 1..{size} (N = {size})")
+        if views is None:
+            grid = k_grid(cfg, ks)
+        else:
+            picked = {(min(k1, fleet - 1), min(k2, size)) for k1, k2 in views}
+            grid = [View("view", k1, k2) for k1, k2 in sorted(picked)]
         limit = hindsight_time.get(size) if isinstance(hindsight_time, dict) else hindsight_time
         results.append(
             sweep_set(settings, f"N={size}, M={cfg.num_vehicles}", cfg,
-                      fixed_instances(cfg, num_instances, seed), k_grid(cfg, ks), limit)
+                      fixed_instances(cfg, num_instances, seed), grid, limit)
         )  # fmt: skip
     return _merge(results)
 
