@@ -88,16 +88,13 @@ def solve_routes(
     xy = np.concatenate([instance["depot_xy"][None], instance["customer_xy"]], 0).astype(float)
     dist = np.sqrt(((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1))  # [N+1, N+1]
     speed = np.asarray(instance["speed"], float)  # [M, N+1]
-    model = pyvrp.Model()
-    locations = [model.add_location(float(x), float(y)) for x, y in xy]
-    model.add_depot(locations[0])
-    profiles = [model.add_profile() for _ in range(m_count)]
-    for profile in profiles:
-        model.add_vehicle_type(num_available=1, profile=profile, unit_distance_cost=1)
+    # The problem as matrices (one routing profile per vehicle): the same data PyVRP's
+    # modelling interface builds edge by edge, without M N^2 Python calls.
+    locations = [pyvrp.Location(x=float(x), y=float(y)) for x, y in xy]
     prize = round((config.price + config.penalty) * PRIZE_SCALE)
-    for j in range(n):
-        model.add_client(
-            locations[j + 1],
+    clients = [
+        pyvrp.Client(
+            location=j + 1,
             service_duration=math.ceil(float(instance["service"][j]) * SCALE),
             tw_early=math.ceil(float(instance["ready"][j]) * SCALE),
             tw_late=math.floor(float(instance["due"][j]) * SCALE),
@@ -105,22 +102,25 @@ def solve_routes(
             prize=prize,
             required=False,
         )
-    dist_units = np.ceil(dist * SCALE).astype(np.int64)
-    for vehicle, profile in enumerate(profiles):
+        for j in range(n)
+    ]
+    vehicle_types = [
+        pyvrp.VehicleType(num_available=1, profile=v, unit_distance_cost=1) for v in range(m_count)
+    ]
+    distance = np.ceil(dist * SCALE).astype(np.int64)
+    distance[:, 0] = 0  # returns to the depot are free
+    durations = []
+    for vehicle in range(m_count):
         travel = np.ceil(dist * SCALE / speed[vehicle][None, :]).astype(np.int64)
-        for i in range(n + 1):
-            for j in range(n + 1):
-                if i == j:
-                    continue
-                to_depot = j == 0
-                model.add_edge(
-                    locations[i],
-                    locations[j],
-                    distance=0 if to_depot else int(dist_units[i, j]),
-                    duration=0 if to_depot else int(travel[i, j]),
-                    profile=profile,
-                )
-    result = model.solve(pyvrp.stop.MaxRuntime(time_limit), seed=seed, display=False)
+        travel[:, 0] = 0
+        durations.append(travel)
+    data = pyvrp.ProblemData(
+        locations, clients, [pyvrp.Depot(location=0)], vehicle_types,
+        [distance] * m_count, durations,
+    )  # fmt: skip
+    result = pyvrp.solve(
+        data, pyvrp.stop.MaxRuntime(time_limit), seed=seed, collect_stats=False, display=False
+    )
     routes: list[list[int]] = [[] for _ in range(m_buf)]
     for route in result.best.routes():
         routes[route.vehicle_type()] = [int(a.idx) + 1 for a in route.schedule() if a.is_client()]
