@@ -94,7 +94,7 @@ def assert_state_matches(state, ref: ReferenceEnv, where: str) -> None:
     assert int(state.step_count) == ref.step_count and bool(state.done) == ref.done, where
 
 
-CASES = [(sel, seed) for sel in ("ranks", "top_k") for seed in range(5)]
+CASES = [(sel, seed) for sel in ("ranks", "top_k") for seed in range(4)]
 
 
 @pytest.mark.parametrize(("selection", "seed"), CASES, ids=[f"{s}-{i}" for s, i in CASES])

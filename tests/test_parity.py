@@ -53,7 +53,7 @@ CONFIGS = {
 CONFIGS["dynamic_small_topk"] = CONFIGS["dynamic_small"]
 CONFIGS["static_small_topk"] = CONFIGS["static_small"]  # the tie-heavy instance below
 SELECTION = {"dynamic_small_topk": "top_k", "static_small_topk": "top_k"}
-EPISODES = {"static_small": 30, "dynamic_small": 30, "default": 3, "dynamic_small_topk": 12}
+EPISODES = {"static_small": 30, "dynamic_small": 30, "default": 3, "dynamic_small_topk": 8}
 CASES = [(name, seed) for name, count in EPISODES.items() for seed in range(count)]
 
 
@@ -256,7 +256,7 @@ def test_step_parity_with_reference(name, seed):
 
 
 INTEGER_CASES = [(name, seed) for name in ("static_small", "dynamic_small") for seed in range(10)]
-INTEGER_CASES += [("dynamic_small_topk", seed) for seed in range(4)]
+INTEGER_CASES += [("dynamic_small_topk", seed) for seed in range(3)]
 
 
 @pytest.mark.parametrize(

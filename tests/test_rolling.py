@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -37,12 +38,13 @@ def two_windows():
 
 
 @functools.cache
-def episode(view: str, k2: int):
+def episodes():
+    """Two episodes of the hand-made instance in one batch, k2 = 3 (every customer in
+    view, the FO view) and k2 = 1 (the nearest only)."""
     env = VRPTW(TWO)
-    policy = RollingHorizonPolicy(TWO, view=view, time_limit=1.0, max_iterations=50)
-    states, timesteps = jax.vmap(env.init, in_axes=(0, None, None))(
-        jax.tree.map(lambda x: x[None], two_windows()), 0, k2
-    )
+    policy = RollingHorizonPolicy(TWO, view="po", time_limit=1.0, max_iterations=50)
+    instances = jax.tree.map(lambda x: jnp.stack([x, x]), two_windows())
+    states, timesteps = jax.vmap(env.init)(instances, jnp.array([0, 0]), jnp.array([3, 1]))
     final, _, traj = jax.jit(lambda k, s, t: rollout(env, policy, k, s, t))(
         jax.random.key(0), states, timesteps
     )
@@ -50,21 +52,24 @@ def episode(view: str, k2: int):
 
 
 def test_rolling_horizon_plans_ahead_where_the_nearest_rule_does_not():
-    final, traj = episode("fo", 3)
+    final, traj = episodes()
     assert traj.action[0, 0] == 2, "the re-plan should start with the urgent far customer"
-    assert float(final.total_reward[0]) == 3.0 and not traj.invalid_action.any()
+    assert float(final.total_reward[0]) == 3.0 and not traj.invalid_action[0].any()
     env = VRPTW(TWO)
     state, ts = env.init(two_windows(), 0, 3)
     node, _, _ = make_nearest_feasible(TWO)(None, state, ts, None)
     assert int(node) == 1  # the rule the re-plan beats here
+    # The FO variant re-plans on observe_full: the same plan as the full PO view.
+    fo = RollingHorizonPolicy(TWO, view="fo", time_limit=1.0, max_iterations=50)
+    assert int(fo(None, state, ts)[0]) == 2
 
 
 def test_rolling_horizon_po_view_plans_only_what_the_vehicle_sees():
     """With k2 = 1 the vehicle sees only customer 1 (the nearest): its plan holds that one
-    customer, so it goes there although the FO plan would not."""
-    final, traj = episode("po", 1)
-    assert traj.action[0, 0] == 1
-    assert not traj.invalid_action.any()
+    customer, so it goes there although the full-view plan would not."""
+    final, traj = episodes()
+    assert traj.action[1, 0] == 1
+    assert not traj.invalid_action[1].any()
 
 
 def test_rolling_horizon_in_a_batch_is_valid_and_reproducible():
