@@ -236,10 +236,17 @@ def _train(args) -> int:
     trainer = make_train(config, args.expert)
     main = is_main_process()
     if main:
+        env = config.env
+        sizes = f"N={env.num_customers}, M={env.num_vehicles}"
+        if env.mixed_sizes:
+            sizes += (
+                f" buffers, n in {env.num_customers_range or (env.num_customers,) * 2}, "
+                f"m in {env.num_vehicles_range or (env.num_vehicles,) * 2}"
+            )
         print(
             f"jaxvrp train: stage {config.stage}, preset {args.preset}, "
             f"{config.iterations} iterations of {config.batch_size} episodes "
-            f"(N={config.env.num_customers}, M={config.env.num_vehicles}, "
+            f"({sizes}, "
             f"k1 in {config.ks[0]}, k2 in {config.ks[1]}, model {trainer.config.model.variant}; "
             f"{config.num_devices} device(s) x {config.device_batch_size} episodes, "
             f"{jax.process_count()} process(es))",

@@ -44,11 +44,16 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
 def write_sweep(
     result: SweepResult, out_dir: str | os.PathLike, settings: dict[str, Any]
 ) -> list[Path]:
-    """Writes sweep.json (settings, rows, timings), sweep.csv, sweep.md and the plots
-    into `out_dir`; returns the paths written."""
+    """Writes sweep.json (settings, rows, timings), sweep.csv, sweep.md, rewards.npz
+    (every method's per-instance rewards at every view, keyed "set|method|k1|k2", for
+    paired comparisons) and the plots into `out_dir`; returns the paths written."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = [out / "sweep.json", out / "sweep.csv", out / "sweep.md"]
+    paths = [out / "sweep.json", out / "sweep.csv", out / "sweep.md", out / "rewards.npz"]
+    np.savez(
+        paths[3],
+        **{f"{s}|{m}|{k1}|{k2}": np.asarray(v) for (s, m, k1, k2), v in result.rewards.items()},
+    )
     paths[0].write_text(
         json.dumps({"settings": settings, "rows": result.rows, "timings": result.timings}, indent=2)
     )
