@@ -32,6 +32,7 @@ from common import SETUPS, machine_info, markdown_table, run_worker, timed, writ
 
 SIZES = [50, 100, 200, 500, 1000, 2000]
 QUICK_SIZES = [50, 1000]
+MIN_TIMING_S = 0.5  # each timing runs back-to-back calls for at least this long
 PO_K1, PO_K2 = 9, 20  # the PO view: the paper's k1 at M = 10, and k2 = 20
 
 
@@ -48,6 +49,20 @@ def _views(n: int) -> list[tuple[str, int, int]]:
         (f"PO k1=M-1 k2={PO_K2}", m - 1, min(PO_K2, n)),
         ("FO", m - 1, n),
     ]
+
+
+def compile_and_time(fn, args, repeats: int):
+    """(compile s, compiled fn, its output, best seconds per call): compiled ahead of time
+    and timed apart; each timing runs back-to-back calls for at least MIN_TIMING_S (short
+    rollouts are noisy), best of `repeats`."""
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    _, once, out = timed(compiled, *args, repeats=1)
+    inner = max(1, int(MIN_TIMING_S / once))
+    repeats = repeats if once < 2.0 else min(repeats, 2)  # long calls vary less
+    _, best, out = timed(compiled, *args, repeats=repeats, inner=inner)
+    return compile_s, compiled, out, best
 
 
 def measure_env(
@@ -89,7 +104,7 @@ def measure_env(
     else:
         roll = jax.jit(run)
         args = (jax.random.key(1), state, ts)
-    first, best, (reward, valid) = timed(roll, *args, repeats=max(2, repeats // 3))
+    roll_compile, roll, (reward, valid), best = compile_and_time(roll, args, repeats)
     roll_live = int(jnp.sum(valid))
     return {
         "setup": setup,
@@ -104,7 +119,7 @@ def measure_env(
         "rollout_instance_steps_per_s": roll_live / best,
         "rollout_ms_per_batched_step": 1e3 * best / length,
         "rollout_s": best,
-        "rollout_compile_s": first - best,
+        "rollout_compile_s": roll_compile,
         "rollout_live_steps": roll_live,
         "rollout_scan_length": length,
         "rollout_whole_episodes": length == config.max_steps,
@@ -138,9 +153,8 @@ def measure_policy(setup: str, n: int, batch: int, repeats: int, steps: int) -> 
         final, _, traj = rollout(env, policy, key, s, t, carry, num_steps=length)
         return final.total_reward, traj.valid
 
-    first, best, (_, valid) = timed(
-        jax.jit(run), jax.random.key(1), state, ts, carry, repeats=max(2, repeats // 3)
-    )
+    args = (jax.random.key(1), state, ts, carry)
+    compile_s, _, (_, valid), best = compile_and_time(jax.jit(run), args, repeats)
     live = int(jnp.sum(valid))
     return {
         "setup": setup,
@@ -152,7 +166,7 @@ def measure_policy(setup: str, n: int, batch: int, repeats: int, steps: int) -> 
         "model": f"cpu preset ({model.model_config.variant}, D={model.model_config.embed_dim})",
         "policy_decisions_per_s": live / best,
         "policy_us_per_decision": 1e6 * best / live,
-        "policy_rollout_compile_s": first - best,
+        "policy_rollout_compile_s": compile_s,
         "encoder_us_per_instance": 1e6 * enc_best / batch,
         "encoder_compile_s": enc_first - enc_best,
         "rollout_scan_length": length,
@@ -192,6 +206,9 @@ def main() -> None:
     parser.add_argument(
         "--baseline-max-n", type=int, default=400, help="largest N the baseline runs (400)"
     )
+    parser.add_argument(
+        "--baseline-rounds", type=int, default=3, help="alternating rounds of both codes (3)"
+    )
     parser.add_argument("--out", type=Path, default=None, help="results folder")
     args = parser.parse_args()
     if args.quick:
@@ -214,11 +231,22 @@ def main() -> None:
         rows += out["rows"]
         policy_rows += out["policy_rows"]
         if args.baseline_src:
+            # This host's speed is bimodal from one process to the next (the same program
+            # measured 0.5x or 1x): the two codes alternate for several rounds in fresh
+            # processes and each row keeps its best round.
             small = [n for n in args.sizes if n <= args.baseline_max_n]
             print(f"[env_throughput] baseline {args.baseline_src}, N = {small} ...", flush=True)
             argv = [*common, "--sizes", *map(str, small), "--no-policy"]
-            base = run_worker(__file__, setup, argv, src=args.baseline_src)
-            base_rows += base["rows"]
+            best_new: dict = {}
+            best_base: dict = {}
+            for _ in range(args.baseline_rounds):
+                for src, best in ((None, best_new), (args.baseline_src, best_base)):
+                    for r in run_worker(__file__, setup, argv, src=src)["rows"]:
+                        key = (r["setup"], r["N"], r["view"])
+                        rate = r["rollout_instance_steps_per_s"]
+                        if key not in best or rate > best[key]["rollout_instance_steps_per_s"]:
+                            best[key] = r
+            base_rows += [{**b, "this_code": best_new[k]} for k, b in best_base.items()]
 
     anchor = {(r["setup"], r["view"]): r for r in rows if r["N"] == min(args.sizes)}
     for r in rows:
@@ -253,12 +281,11 @@ def main() -> None:
             markdown_table(list(pcols.values()), [[r[k] for k in pcols] for r in policy_rows])
         )
     if base_rows:
-        new = {(r["setup"], r["N"], r["view"]): r for r in rows}
         bcols = ["setup", "N", "view", "baseline rollout live steps/s", "this code",
                  "this / baseline", "baseline compile s", "baseline HLO lines"]  # fmt: skip
         brows = []
         for b in base_rows:
-            r = new[(b["setup"], b["N"], b["view"])]
+            r = b["this_code"]
             brows.append([b["setup"], b["N"], b["view"], b["rollout_instance_steps_per_s"],
                           r["rollout_instance_steps_per_s"],
                           r["rollout_instance_steps_per_s"] / b["rollout_instance_steps_per_s"],
@@ -274,7 +301,12 @@ def main() -> None:
         "where shorter); step compile s / HLO lines = jit(vmap(step)) alone; "
         "an instance-step is one live decision. Policy = the cpu preset's model (fresh "
         "parameters, greedy) on the PO view k1 = 9, k2 = 20, same batch and rollout length."
-        + (f" Baseline = {args.baseline_src}, same run." if args.baseline_src else "")
+        + (
+            f" Baseline = {args.baseline_src}, same run: both codes alternate in fresh "
+            f"processes for {args.baseline_rounds} rounds, each row its best round."
+            if args.baseline_src
+            else ""
+        )
     )
     text = "\n\n".join([header, *tables])
     payload = {

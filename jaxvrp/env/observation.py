@@ -4,10 +4,11 @@ The k nearest of C candidates (by squared distance, ties to the lower index) are
 by one of two methods, picked statically from C and the number of slots S
 (`selection_method`, measured on XLA:CPU, docs/design.md):
 
-- "ranks" (small C): a candidate's rank (the number of candidates strictly nearer) is
-  accumulated over a Python-unrolled loop of elementwise compares that XLA fuses into
-  one kernel; slot s then takes the candidate of rank s. O(C^2) work and a program that
-  grows with C, but no sort: the fastest form up to about a hundred candidates.
+- "ranks" (small C, or C <= 256 for a near-full view): a candidate's rank (the number
+  of candidates strictly nearer) is accumulated over a Python-unrolled loop of
+  elementwise compares that XLA fuses into one kernel; slot s then takes the candidate
+  of rank s. O(C^2) work and a program that grows with C, but no sort: the fastest form
+  up to about a hundred candidates (a few hundred for a near-full view).
 - "top_k": `lax.top_k` of the negated distances, O(C log S) with a program whose size
   does not depend on C (XLA's top-k keeps equal keys in index order, so ties go to the
   lower index as in "ranks").
@@ -23,9 +24,11 @@ from jaxvrp.env.padding import present_vehicles
 from jaxvrp.env.types import Instance, Observation, State
 
 SELECTION_METHODS = ("ranks", "top_k")
-# "ranks" while C <= RANKS_MAX_CANDIDATES (the crossover measured on XLA:CPU), so the
-# unrolled part of a program never exceeds that many candidates.
+# "ranks" while C <= RANKS_MAX_CANDIDATES, or C <= RANKS_MAX_FULL for a near-full view
+# (S > C / 2, where top-k is a whole sort): the crossovers measured on XLA:CPU. The
+# unrolled part of a program never exceeds RANKS_MAX_FULL candidates.
 RANKS_MAX_CANDIDATES = 128
+RANKS_MAX_FULL = 256
 
 
 def node_position(instance: Instance, node: jax.Array) -> jax.Array:
@@ -68,8 +71,10 @@ def slot_ids(rank: jax.Array, k: jax.Array, num_slots: int) -> jax.Array:
 def selection_method(num_candidates: int, num_slots: int) -> str:
     """The faster exact method for S = `num_slots` nearest of C = `num_candidates`
     (static sizes): "ranks" for small C, else "top_k" (module docstring)."""
-    del num_slots  # measured: the crossover depends on C alone, near 100-200 for any S
-    return "ranks" if num_candidates <= RANKS_MAX_CANDIDATES else "top_k"
+    c, s = num_candidates, num_slots
+    if c <= RANKS_MAX_CANDIDATES or (c <= RANKS_MAX_FULL and 2 * s > c):
+        return "ranks"
+    return "top_k"
 
 
 def nearest_slots(
