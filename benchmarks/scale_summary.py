@@ -1,0 +1,131 @@
+"""Tables of the study beyond the paper (benchmarks/RESULTS.md) from `jaxvrp evaluate`
+output folders (sweep.json and rewards.npz):
+
+    python benchmarks/scale_summary.py table DIR [DIR ...]     # every method at every view
+    python benchmarks/scale_summary.py paired DIR A B [--view K1:K2]
+        # A - B per instance (paired), mean and 95% CI, per set of DIR
+    python benchmarks/scale_summary.py seeds DIR A_TEMPLATE B_TEMPLATE --seeds 1 2 3 [--view K1:K2]
+        # the same for A_TEMPLATE.format(seed=s) - B_TEMPLATE.format(seed=s), each seed
+        # and all seeds pooled (the mean over seeds of each instance's difference)
+
+A view is "K1:K2" as in the rows (k1 = M-1 and k2 = N is the full view, written "full").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def load(folder: Path) -> tuple[list[dict], dict[tuple[str, str, int, int], np.ndarray]]:
+    rows = json.loads((folder / "sweep.json").read_text())["rows"]
+    with np.load(folder / "rewards.npz", allow_pickle=False) as data:
+        rewards = {}
+        for name in data.files:
+            set_name, method, k1, k2 = name.rsplit("|", 3)
+            rewards[(set_name, method, int(k1), int(k2))] = data[name]
+    return rows, rewards
+
+
+def mean_ci(x: np.ndarray) -> tuple[float, float]:
+    x = np.asarray(x, float)
+    half = 1.96 * x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else float("nan")
+    return float(x.mean()), float(half)
+
+
+def view_of(text: str | None, n: int, m: int) -> tuple[int, int]:
+    if text in (None, "full"):
+        return m - 1, n
+    k1, k2 = (int(v) for v in text.split(":"))
+    return min(k1, m - 1), min(k2, n)
+
+
+def table(folders: list[Path]) -> str:
+    lines = []
+    for folder in folders:
+        rows, _ = load(folder)
+        for set_name in dict.fromkeys(r["set"] for r in rows):
+            of_set = [r for r in rows if r["set"] == set_name]
+            n, m = of_set[0]["N"], of_set[0]["M"]
+            head = "| method | view (k1, k2) | reward | 95% CI | served | late | expired |"
+            lines += [f"\n{folder}: {set_name}\n", head, "|---|---|---|---|---|---|---|"]
+            for r in of_set:
+                view = "full" if (r["k1"], r["k2"]) == (m - 1, n) else f"({r['k1']}, {r['k2']})"
+                lines.append(
+                    f"| {r['method']} | {view} | {r['mean']:.2f} | +-{r['ci95']:.2f} | "
+                    f"{r['served']:.2f} | {r['late']:.2f} | {r['expired']:.2f} |"
+                )
+    return "\n".join(lines)
+
+
+def paired(folder: Path, a: str, b: str, view: str | None) -> list[str]:
+    rows, rewards = load(folder)
+    out = []
+    for set_name in dict.fromkeys(r["set"] for r in rows):
+        r0 = next(r for r in rows if r["set"] == set_name)
+        k1, k2 = view_of(view, r0["N"], r0["M"])
+        ka, kb = (set_name, a, k1, k2), (set_name, b, k1, k2)
+        if ka not in rewards or kb not in rewards:
+            continue
+        d = rewards[ka] - rewards[kb]
+        mean, half = mean_ci(d)
+        out.append(
+            f"| {set_name} | ({k1}, {k2}) | {a} - {b} | {mean:+.2f} | +-{half:.2f} | {len(d)} |"
+        )
+    return out
+
+
+def seeds(folder: Path, a: str, b: str, seed_list: list[int], view: str | None) -> list[str]:
+    rows, rewards = load(folder)
+    out = []
+    for set_name in dict.fromkeys(r["set"] for r in rows):
+        r0 = next(r for r in rows if r["set"] == set_name)
+        k1, k2 = view_of(view, r0["N"], r0["M"])
+        diffs = []
+        for s in seed_list:
+            ka = (set_name, a.format(seed=s), k1, k2)
+            kb = (set_name, b.format(seed=s), k1, k2)
+            if ka in rewards and kb in rewards:
+                d = rewards[ka] - rewards[kb]
+                diffs.append(d)
+                mean, half = mean_ci(d)
+                out.append(f"| {set_name} | ({k1}, {k2}) | seed {s} | {mean:+.2f} | +-{half:.2f} |")
+        if diffs:
+            mean, half = mean_ci(np.mean(diffs, axis=0))
+            pooled = f"{len(diffs)} seeds pooled"
+            out.append(f"| {set_name} | ({k1}, {k2}) | {pooled} | {mean:+.2f} | +-{half:.2f} |")
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("table")
+    t.add_argument("folders", nargs="+", type=Path)
+    p = sub.add_parser("paired")
+    p.add_argument("folder", type=Path)
+    p.add_argument("a")
+    p.add_argument("b")
+    p.add_argument("--view")
+    s = sub.add_parser("seeds")
+    s.add_argument("folder", type=Path)
+    s.add_argument("a")
+    s.add_argument("b")
+    s.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    s.add_argument("--view")
+    args = parser.parse_args()
+    if args.command == "table":
+        print(table(args.folders))
+    elif args.command == "paired":
+        print("| set | view | difference | mean | 95% CI | instances |\n|---|---|---|---|---|---|")
+        print("\n".join(paired(args.folder, args.a, args.b, args.view)))
+    else:
+        print(f"| set | view | {args.a} - {args.b} | mean | 95% CI |\n|---|---|---|---|---|")
+        print("\n".join(seeds(args.folder, args.a, args.b, args.seeds, args.view)))
+
+
+if __name__ == "__main__":
+    main()
