@@ -9,6 +9,7 @@
 #   bash benchmarks/scale_study.sh transformer  # the transformer variant against fast, N = 20
 #   bash benchmarks/scale_study.sh pairs        # MACOPO / MAPG at k2 = 20, three seeds, two settings
 #   bash benchmarks/scale_study.sh ablation     # MACOPO with beta1 held against the cross-entropy
+#   bash benchmarks/scale_study.sh evaluate     # the study's sweeps (benchmarks/RESULTS.md)
 #   bash benchmarks/scale_study.sh all          # every part, in this order
 #
 # RUNS (default runs/scale) holds the run directories. On a 2-core CPU every run uses the
@@ -82,6 +83,54 @@ ablation() {  # the literal eq. 19: beta1 held against H(mu~ || pi) instead of K
   done
 }
 
+OUT=${OUT:-benchmarks/results/scale}
+
+evaluate() {
+  local m5=${EXPERT_M5:-$RUNS/expert-m5-d32}
+  local runs=(cpu-expert "$m5" "$RUNS/expert-n100" "$RUNS/expert-mixed" "$RUNS/macopo-mixed-k2")
+  local labels=(fo-n50-m10 fo-n50-m5 fo-n100-m10 fo-mixed macopo-mixed)
+  local common=(--label "${labels[@]}" --expert "$RUNS/expert-mixed" --views 99:100 99:20 --workers 2)
+  # Every policy at the four settings, 1,000 fixed instances: the full view and k2 = 20.
+  for m in 5 10; do
+    jaxvrp evaluate "${runs[@]}" "${common[@]}" --sizes 50 100 --vehicles "$m" \
+      --instances 1000 --hindsight 0.3 1.0 --out "$OUT/main-m$m"
+  done
+  # The rolling-horizon baseline (0.02 s per re-plan) on 200 of them, with every policy.
+  for m in 5 10; do
+    jaxvrp evaluate "${runs[@]}" "${common[@]}" --sizes 50 100 --vehicles "$m" \
+      --instances 200 --hindsight 0.3 1.0 --rolling-horizon 0.02 --rolling-k2 20 \
+      --out "$OUT/rolling-m$m"
+  done
+  # Solomon R101 and RC101 with 25 vehicles (deterministic travel).
+  local solomon=${SOLOMON:-../shared/data/solomon}
+  if [ -f "$solomon/R101.txt" ]; then
+    jaxvrp evaluate "${runs[@]}" --label "${labels[@]}" --expert "$RUNS/expert-mixed" \
+      --file "$solomon/R101.txt" "$solomon/RC101.txt" --vehicles 25 --views 24:100 24:20 \
+      --hindsight 5 --rolling-horizon 0.05 --rolling-k2 20 --workers 2 --out "$OUT/solomon"
+  fi
+  # MACOPO against MAPG at k2 = 20 (three seeds; the cross-entropy ablation beside at M = 5).
+  local pairs_m5=() pairs_n100=()
+  for seed in 1 2 3; do
+    pairs_m5+=("$RUNS/macopo-m5-k20-s$seed" "$RUNS/mapg-m5-k20-s$seed" "$RUNS/macopo-ce-m5-k20-s$seed")
+    pairs_n100+=("$RUNS/macopo-n100-k20-s$seed" "$RUNS/mapg-n100-k20-s$seed")
+  done
+  jaxvrp evaluate "${pairs_m5[@]}" --label $(for r in "${pairs_m5[@]}"; do basename "$r"; done) \
+    --expert "$m5" --sizes 50 --vehicles 5 --views 4:20 4:50 --instances 1000 --out "$OUT/pairs-m5"
+  jaxvrp evaluate "${pairs_n100[@]}" --label $(for r in "${pairs_n100[@]}"; do basename "$r"; done) \
+    --expert "$RUNS/expert-n100" --sizes 100 --vehicles 10 --views 9:20 9:100 --instances 1000 \
+    --out "$OUT/pairs-n100"
+  # The transformer variant against fast at N = 20, M = 4.
+  jaxvrp evaluate "$RUNS/small-transformer" "$RUNS/small-fast" --label transformer fast \
+    --expert "$RUNS/small-fast" --sizes 20 --vehicles 4 --views 3:20 --instances 1000 \
+    --out "$OUT/transformer"
+  # The scale-up: the mixed-size PO policy (k2 = 20) and FO expert at N = 200, 500, 1,000.
+  jaxvrp evaluate "$RUNS/macopo-mixed-k2" --label macopo-mixed --expert "$RUNS/expert-mixed" \
+    --sizes 200 500 --vehicles 40 100 --views 24:20 9:20 --instances 100 --hindsight 5 10 \
+    --workers 2 --out "$OUT/scale-up"
+  jaxvrp evaluate "$RUNS/macopo-mixed-k2" --label macopo-mixed --expert "$RUNS/expert-mixed" \
+    --sizes 1000 --vehicles 200 --views 24:20 9:20 --instances 100 --out "$OUT/scale-up-1000"
+}
+
 case "${1:-}" in
   widths) widths ;;
   experts) experts ;;
@@ -89,9 +138,10 @@ case "${1:-}" in
   transformer) transformer ;;
   pairs) pairs ;;
   ablation) ablation ;;
-  all) widths; experts; mixed; transformer; pairs; ablation ;;
+  evaluate) evaluate ;;
+  all) widths; experts; mixed; transformer; pairs; ablation; evaluate ;;
   *)
-    echo "usage: $0 widths|experts|mixed|transformer|pairs|ablation|all" >&2
+    echo "usage: $0 widths|experts|mixed|transformer|pairs|ablation|evaluate|all" >&2
     exit 2
     ;;
 esac

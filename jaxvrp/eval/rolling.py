@@ -16,8 +16,16 @@ now):
   availability time and ending at the depot, where returns cost nothing (the episode
   scores customers only; a vehicle need not come back);
 - one optional client per customer, windows [ready, due] on the start of service
-  (rounded inwards), service times rounded up, travel times dist / V rounded up, prize
-  (price + penalty) x 10^6 (one more customer outweighs all distance, which breaks ties).
+  (rounded inwards), service times rounded up, travel times dist / V rounded up;
+- the objective, lexicographic through its scales: the most customers (a prize of
+  (price + penalty) x 10^6 each), then the fewest vehicles other than the acting one (a
+  fixed cost of 4 x 10^5 each), then distance (in 1/100 km, below either).
+The middle term makes the vehicle that must decide now take the work among equally good
+plans. Without it a vehicle at the depot whose plan gave its customers to others chose
+the depot, which ends its day for good when no request is hidden (the environment has no
+"wait a while" action); in a PO view, where the other vehicles see other customers and
+do not follow this vehicle's plan, that retired whole fleets (16 instances at N = 100,
+M = 10, k2 = 20: 9.6 without the term, 69.3 with it; the full view: 88.4 and 87.3).
 Travel is planned at the mean speed: the realised speeds, which only the hindsight
 reference knows, make some planned visits late.
 
@@ -50,7 +58,12 @@ from jaxvrp.env.heuristics import slot_to_node
 from jaxvrp.env.types import Observation, State, TimeStep
 
 SCALE = 100  # PyVRP time units per minute (as the hindsight reference)
+# Objective, in this order: customers served (a prize each), then the fewest other
+# vehicles used (a fixed cost for each, none for the acting one), then distance. A plan's
+# distance stays below 4 x 10^5 (4,000 km in 1/100 km), and a prize outweighs the fixed
+# cost. (Larger scales pushed PyVRP's penalties for infeasibility to their bound.)
 PRIZE_SCALE = 10**6
+OTHER_VEHICLE_COST = 4 * 10**5
 VIEWS = ("fo", "po")
 
 # Per-process counters of the re-plans (read by `replan_stats`).
@@ -120,31 +133,37 @@ def first_stop(replan: Replan) -> int:
         )
         for c in range(slots.size)
     ]
-    vehicle_types = [
-        pyvrp.VehicleType(
-            num_available=1,
-            start_depot=1 + i,
-            end_depot=0,
-            tw_early=math.ceil(float(avail[i]) * SCALE),
-            unit_distance_cost=1,
-        )
-        for i in range(num_v)
-    ]
-    # Distances break ties between plans that serve as many customers (free returns).
-    data = pyvrp.ProblemData(locations, clients, depots, vehicle_types, [travel], [travel])
-    stop = pyvrp.stop.MaxRuntime(replan.time_limit)
-    if replan.max_iterations is not None:
-        stop = pyvrp.stop.MultipleCriteria([pyvrp.stop.MaxIterations(replan.max_iterations), stop])
-    t0 = time.perf_counter()
-    result = pyvrp.solve(data, stop, seed=replan.seed, collect_stats=False, display=False)
-    _STATS["replans"] += 1
-    _STATS["seconds"] += time.perf_counter() - t0
-    for route in result.best.routes():
-        if route.vehicle_type() == 0:  # the acting vehicle
-            for activity in route.schedule():
-                if activity.is_client():
-                    return int(slots[activity.idx]) + 1
-    return 0
+
+    def plan(prefer_acting: bool = True) -> int:
+        vehicle_types = [
+            pyvrp.VehicleType(
+                num_available=1,
+                start_depot=1 + i,
+                end_depot=0,
+                fixed_cost=OTHER_VEHICLE_COST if prefer_acting and i > 0 else 0,
+                tw_early=math.ceil(float(avail[i]) * SCALE),
+                unit_distance_cost=1,
+            )
+            for i in range(num_v)
+        ]
+        data = pyvrp.ProblemData(locations, clients, depots, vehicle_types, [travel], [travel])
+        stop = pyvrp.stop.MaxRuntime(replan.time_limit)
+        if replan.max_iterations is not None:
+            stop = pyvrp.stop.MultipleCriteria(
+                [pyvrp.stop.MaxIterations(replan.max_iterations), stop]
+            )
+        t0 = time.perf_counter()
+        result = pyvrp.solve(data, stop, seed=replan.seed, collect_stats=False, display=False)
+        _STATS["replans"] += 1
+        _STATS["seconds"] += time.perf_counter() - t0
+        for route in result.best.routes():
+            if route.vehicle_type() == 0:  # the acting vehicle
+                for activity in route.schedule():
+                    if activity.is_client():
+                        return int(slots[activity.idx]) + 1
+        return 0
+
+    return plan()
 
 
 def _first_stops(replans: list[Replan]) -> tuple[list[int], int, float]:

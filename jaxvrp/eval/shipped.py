@@ -8,6 +8,7 @@ and (M-1, N) (the full view); all the shipped policies share one compiled progra
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -38,17 +39,23 @@ def check_views(num_vehicles: int, num_customers: int) -> list[View]:
 
 def check_rewards(runs: list[str]) -> dict[str, dict[str, float]]:
     """{run: {"k1=.., k2=..": greedy mean reward}} of the check on `runs` (directories
-    or shipped names trained on one problem size)."""
-    config = read_config(run_path(runs[0])).env
-    instances = fixed_instances(config, CHECK_INSTANCES, CHECK_SEED)
-    loaded = [load_for(r, config, str(r)) for r in runs]
-    views = check_views(config.num_vehicles, config.num_customers)
-    result = sweep_instances(
-        "check", config, instances, loaded, views=views, baselines=False, progress=False
-    )
+    or shipped names), each on its own training distribution (mixed sizes included):
+    the runs trained on the same distribution share one set and one compiled program
+    per model."""
+    groups: dict[Any, list[str]] = {}
+    for r in runs:
+        env = read_config(run_path(r)).env
+        groups.setdefault(dataclasses.replace(env, max_k1=None, max_k2=None), []).append(r)
     out: dict[str, dict[str, float]] = {str(r): {} for r in runs}
-    for row in result.rows:
-        out[row["method"]][f"k1={row['k1']}, k2={row['k2']}"] = row["mean"]
+    for config, members in groups.items():
+        instances = fixed_instances(config, CHECK_INSTANCES, CHECK_SEED)
+        loaded = [load_for(r, config, str(r)) for r in members]
+        views = check_views(config.num_vehicles, config.num_customers)
+        result = sweep_instances(
+            "check", config, instances, loaded, views=views, baselines=False, progress=False
+        )
+        for row in result.rows:
+            out[row["method"]][f"k1={row['k1']}, k2={row['k2']}"] = row["mean"]
     return out
 
 
