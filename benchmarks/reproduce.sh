@@ -12,7 +12,9 @@
 # minutes of hindsight solves (two processes) and 10 of policy evaluation. The FO expert is the shipped one (stage 1, cpu
 # preset, 3,000 iterations with a cosine schedule, seed 0: 34 minutes beside another run); to
 # train it again:
-#   jaxvrp train --stage expert --preset cpu --lr-schedule cosine --seed 0 --out RUNS/cpu-expert
+#   jaxvrp train --stage expert --preset cpu --lr-schedule cosine --seed 0 --iterations 3000 \
+#     --model.embed-dim 32 --model.ff-dim 64 --out RUNS/cpu-expert
+# (the cpu preset was width 32 then; it is width 64 since the study of RESULTS.md's last part)
 # Every command continues where it stopped when run again (--resume; cached hindsight).
 set -euo pipefail
 RUNS=${1:-runs/reproduction}
@@ -25,6 +27,7 @@ for policy in k1 k2; do
     expert=(); [ "$stage" = macopo ] && expert=(--expert cpu-expert)
     resume=(); [ -d "$out" ] && resume=(--resume)
     jaxvrp train --stage "$stage" --preset cpu --lr-schedule cosine --iterations 800 --seed 1 \
+      --model.embed-dim 32 --model.ff-dim 64 \
       --num-devices 2 "${expert[@]}" "${ranges[@]}" --out "$out" "${resume[@]}"
   done
 done

@@ -18,7 +18,7 @@ set -euo pipefail
 RUNS=${RUNS:-runs/scale}
 mkdir -p "$RUNS"
 
-train() {  # train OUT ARGS...: a new run, or the one in OUT continued
+train() {  # train OUT ARGS...: a new run, or the one in OUT continued (the cpu preset)
   local out=$1
   shift
   local resume=()
@@ -27,30 +27,31 @@ train() {  # train OUT ARGS...: a new run, or the one in OUT continued
     --out "$out" "${resume[@]}"
 }
 
-# One CPU budget for every width: the cpu preset's 3,000 iterations at width 32, and for a
-# wider model the iterations it runs in the same time (3,000 x its measured training
+# One CPU budget for every width: the former cpu preset's 3,000 iterations at width 32, and
+# for a wider model the iterations it runs in the same time (3,000 x its measured training
 # throughput / width 32's: 650, 460 and 220 instances/s at N = 50, M = 5 on this host).
+# Width 64 won; the cpu preset is now width 64 at 2,100 iterations.
 widths() {
-  train "$RUNS/expert-m5-d32" --stage expert --env.num-vehicles 5 --seed 0 --iterations 3000
+  train "$RUNS/expert-m5-d32" --stage expert --env.num-vehicles 5 --seed 0 --iterations 3000 \
+    --model.embed-dim 32 --model.ff-dim 64
   train "$RUNS/expert-m5-d64" --stage expert --env.num-vehicles 5 --seed 0 --iterations 2100 \
     --model.embed-dim 64 --model.ff-dim 128
   train "$RUNS/expert-m5-d128" --stage expert --env.num-vehicles 5 --seed 0 --iterations 1000 \
     --model.embed-dim 128 --model.ff-dim 256
 }
 
-# The model of every later run: the cpu preset's (width 32, which the width study keeps).
+# Every later run: the cpu preset (width 64; 2,100 iterations for an expert).
 MIXED=(--env.num-customers 100 --env.num-vehicles 25 --env.num-customers-range 20 100
   --env.num-vehicles-range 3 25)
 
 experts() {
-  train "$RUNS/expert-n100" --stage expert --env.num-customers 100 --env.num-vehicles 10 \
-    --seed 0 --iterations 3000
-  train "$RUNS/expert-mixed" --stage expert "${MIXED[@]}" --seed 0 --iterations 3000
+  train "$RUNS/expert-n100" --stage expert --env.num-customers 100 --env.num-vehicles 10 --seed 0
+  train "$RUNS/expert-mixed" --stage expert "${MIXED[@]}" --seed 0
 }
 
 mixed() {  # k1 = M-1 of each instance (clamped), k2 ~ U(10, 50) clamped to its n
   train "$RUNS/macopo-mixed-k2" --stage macopo --expert "$RUNS/expert-mixed" "${MIXED[@]}" \
-    --k1-range 24 24 --k2-range 10 50 --seed 1 --iterations 1500
+    --k1-range 24 24 --k2-range 10 50 --seed 1 --iterations 1000
 }
 
 transformer() {  # the same budget in instances for both variants, at N = 20, M = 4
@@ -63,7 +64,7 @@ pairs() {  # MACOPO against MAPG at k2 = 20 (k1 = M-1) where the view costs the 
   for seed in 1 2 3; do
     for setting in m5 n100; do
       if [ "$setting" = m5 ]; then
-        env=(--env.num-customers 50 --env.num-vehicles 5 --k1-range 4 4); expert="${EXPERT_M5:-$RUNS/expert-m5-d32}"
+        env=(--env.num-customers 50 --env.num-vehicles 5 --k1-range 4 4); expert="${EXPERT_M5:-$RUNS/expert-m5-d64}"
       else
         env=(--env.num-customers 100 --env.num-vehicles 10 --k1-range 9 9); expert="$RUNS/expert-n100"
       fi
@@ -77,7 +78,7 @@ pairs() {  # MACOPO against MAPG at k2 = 20 (k1 = M-1) where the view costs the 
 
 ablation() {  # the literal eq. 19: beta1 held against H(mu~ || pi) instead of KL
   for seed in 1 2 3; do
-    train "$RUNS/macopo-ce-m5-k20-s$seed" --stage macopo --expert "${EXPERT_M5:-$RUNS/expert-m5-d32}" \
+    train "$RUNS/macopo-ce-m5-k20-s$seed" --stage macopo --expert "${EXPERT_M5:-$RUNS/expert-m5-d64}" \
       --env.num-customers 50 --env.num-vehicles 5 --k1-range 4 4 --k2-range 20 20 \
       --divergence cross_entropy --seed "$seed" --iterations 800
   done
@@ -86,7 +87,7 @@ ablation() {  # the literal eq. 19: beta1 held against H(mu~ || pi) instead of K
 OUT=${OUT:-benchmarks/results/scale}
 
 evaluate() {
-  local m5=${EXPERT_M5:-$RUNS/expert-m5-d32}
+  local m5=${EXPERT_M5:-$RUNS/expert-m5-d64}
   local runs=(cpu-expert "$m5" "$RUNS/expert-n100" "$RUNS/expert-mixed" "$RUNS/macopo-mixed-k2")
   local labels=(fo-n50-m10 fo-n50-m5 fo-n100-m10 fo-mixed macopo-mixed)
   local common=(--label "${labels[@]}" --expert "$RUNS/expert-mixed" --views 99:100 99:20 --workers 2)

@@ -27,8 +27,10 @@ PO_K2 = 20
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=Path("quickstart"))
-    parser.add_argument("--expert-iterations", type=int, default=200)
-    parser.add_argument("--po-iterations", type=int, default=150)
+    # The cpu preset's width-64 model, as many iterations as its width-32 model used to
+    # run in the same time (the preset's budget ratio, 2,100 / 3,000).
+    parser.add_argument("--expert-iterations", type=int, default=140)
+    parser.add_argument("--po-iterations", type=int, default=105)
     parser.add_argument("--instances", type=int, default=1000, help="fixed evaluation set")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()

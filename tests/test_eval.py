@@ -422,10 +422,12 @@ def test_shipped_policies_reproduce_the_figures_recorded_beside_them():
 
 
 def test_stage2_takes_a_shipped_expert_by_name():
-    from jaxvrp import TrainConfig, make_train
+    from jaxvrp import ModelConfig, TrainConfig, make_train
     from jaxvrp.train.checkpoint import SHIPPED
 
-    config = TrainConfig.preset("cpu", "macopo", k2_range=(20, 20))
+    # The shipped expert's model: the small width (the cpu preset was width 32 then).
+    model = ModelConfig.small(variant="fast")
+    config = TrainConfig.preset("cpu", "macopo", k2_range=(20, 20), model=model)
     assert make_train(config, "cpu-expert").expert_dir == SHIPPED / "cpu-expert"
 
 

@@ -48,6 +48,7 @@ N, M = 10, 3
 EXPERT_ARGS = [
     "train", "--stage", "expert", "--preset", "cpu",
     "--env.num-customers", str(N), "--env.num-vehicles", str(M),
+    "--model.embed-dim", "32", "--model.ff-dim", "64",  # the small width: fast tests
     "--batch-size", "64", "--iterations", "40", "--chunk-iterations", "10",
     "--checkpoint-every", "1", "--seed", "0",
 ]  # fmt: skip

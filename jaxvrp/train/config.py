@@ -187,15 +187,18 @@ class TrainConfig:
 
     @classmethod
     def preset(cls, name: str, stage: str = "expert", **overrides) -> TrainConfig:
-        """`paper` (the paper's hyper-parameters, SPEC section 5) or `cpu` (a small model
-        that trains a stage in at most 30 minutes on a 2-core CPU), with overrides."""
+        """`paper` (the paper's hyper-parameters, SPEC section 5) or `cpu` (a small model,
+        width 64, that trains a stage at N = 50 in about 20 to 30 minutes on a 2-core
+        CPU), with overrides."""
         if name == "paper":
             fields: dict[str, Any] = {}
         elif name == "cpu":
             fields = {
-                "model": ModelConfig.small(variant="fast"),
+                # Width 64: the best of 32 / 64 / 128 within one CPU budget (the iterations
+                # each width trains in the same time; benchmarks/RESULTS.md).
+                "model": ModelConfig.small(variant="fast", embed_dim=64, ff_dim=128),
                 "batch_size": 256,
-                "iterations": 3_000,
+                "iterations": 2_100,
                 "iterations_per_epoch": 100,
                 "chunk_iterations": 10,
                 "checkpoint_every": 5,
