@@ -1,0 +1,53 @@
+"""Ships the study's policies with the package (benchmarks/RESULTS.md, "Where the room
+is"): each run's config, run.json and final checkpoint under jaxvrp/policies/NAME, with
+figures.json holding the short greedy check a test reproduces and the figures the policy
+reached in the study's sweeps (mean reward and 95% CI per set and view).
+
+    python scripts/ship_scale.py RUNS_DIR SWEEP_JSON [SWEEP_JSON ...]
+
+RUNS_DIR holds the runs of benchmarks/scale_study.sh; in the sweeps they are labelled as
+that script's `evaluate` part labels them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from ship_reproduction import figures_of  # scripts/ship_reproduction.py, beside this file
+
+from jaxvrp.eval.shipped import ship
+
+# shipped name: (run directory in RUNS_DIR, label in the sweeps, shipped name of its expert)
+POLICIES = {
+    "cpu-expert-m5": ("expert-m5-d64", "fo-n50-m5", None),
+    "cpu-expert-n100": ("expert-n100", "fo-n100-m10", None),
+    "cpu-mixed-expert": ("expert-mixed", "fo-mixed", None),
+    "cpu-mixed-macopo-k2": ("macopo-mixed-k2", "macopo-mixed", "cpu-mixed-expert"),
+}
+
+
+def merged_figures(sweeps: list[dict], label: str, sources: list[str]) -> dict:
+    """`figures_of` over several sweeps (sets of the same instance count and seed)."""
+    parts = [figures_of(s, label, src) for s, src in zip(sweeps, sources, strict=True)]
+    by_set: dict = {}
+    for p in parts:
+        by_set.update(p["mean_reward_and_ci95"])
+    return {**parts[0], "source": sources, "mean_reward_and_ci95": by_set}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("runs", type=Path)
+    p.add_argument("sweeps", type=Path, nargs="+")
+    args = p.parse_args()
+    sweeps = [json.loads(path.read_text()) for path in args.sweeps]
+    sources = [str(path) for path in args.sweeps]
+    for name, (run, label, expert) in POLICIES.items():
+        figures = merged_figures(sweeps, label, sources)
+        print(f"shipped {ship(args.runs / run, name, expert, figures)}")
+
+
+if __name__ == "__main__":
+    main()
