@@ -206,6 +206,11 @@ def test_sizes_and_ranges_are_checked():
         pad_instance(VRPTW(SMALL).generate(jax.random.key(0)), 8, 5)
     with pytest.raises(ValueError, match="already padded"):
         pad_instance(inst.replace(num_customers=jnp.asarray(3)), 20, 5)
+    # Under vmap the sizes a batch already holds are traced: they are kept, not replaced.
+    batch = jax.tree.map(lambda x: jnp.stack([x, x]), inst)
+    batch = batch.replace(num_customers=jnp.array([3, 14]), num_vehicles=jnp.array([2, 5]))
+    again = jax.vmap(lambda x: pad_instance(x, 16, 6))(batch)
+    assert again.num_customers.tolist() == [3, 14] and again.num_vehicles.tolist() == [2, 5]
 
 
 def test_a_sweep_padded_into_one_pair_of_buffers_compiles_once_and_scores_the_same():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -92,7 +93,7 @@ def test_rolling_horizon_in_a_batch_is_valid_and_reproducible():
 def test_rolling_horizon_joins_the_sweep_and_is_cached(tmp_path):
     cfg = EnvConfig(num_customers=6, num_vehicles=2)
     instances = jax.vmap(VRPTW(cfg).generate)(jax.random.split(jax.random.key(5), 3))
-    policy = RollingHorizonPolicy(cfg, time_limit=1.0, max_iterations=20)
+    policy = RollingHorizonPolicy(cfg, view="po", time_limit=1.0, max_iterations=20)
     views = [View("full", 1, 6), View("k2", 1, 3)]
     run = functools.partial(
         sweep_instances, "tiny", cfg, instances, [], None, baselines=False, rolling=policy,
@@ -101,10 +102,18 @@ def test_rolling_horizon_joins_the_sweep_and_is_cached(tmp_path):
     first, second = run(), run()
     rows = [r for r in first.rows if r["method"] == ROLLING]
     assert [(r["k1"], r["k2"]) for r in rows] == [(1, 6), (1, 3)]
-    assert len(list(tmp_path.glob("rolling_*.npz"))) == 2
+    files = sorted(tmp_path.glob("rolling_*po_k*.npz"))
+    assert len(files) == 2
+    for f in files:  # each re-plan on the episode's view: its first stops are all valid
+        with np.load(f) as data:
+            assert data["invalid"].sum() == 0 and data["decisions"].sum() > 0
     assert [t.get("cached") for t in second.timings] == [True]
     for key, rewards in first.rewards.items():
         np.testing.assert_array_equal(second.rewards[key], rewards)
+    fo = dataclasses.replace(policy, view="fo")  # an FO plan at a PO view: refused
+    with pytest.raises(ValueError, match="view='po'"):
+        sweep_instances("tiny", cfg, instances, [], None, baselines=False, rolling=fo,
+                        rolling_views=views, progress=False)  # fmt: skip
     with pytest.raises(ValueError, match="time_limit"):
         RollingHorizonPolicy(cfg, time_limit=0)
     with pytest.raises(ValueError, match="view"):

@@ -44,7 +44,8 @@ def pad_instance(
     buffers of `num_customers` N >= n and `num_vehicles` M >= m: the padding rows hold
     `fill` (never read), and the sizes n, m are recorded in the instance. A padded
     instance plays exactly like the original. Raises `ValueError` if a buffer is smaller
-    than the instance or the instance already carries sizes smaller than its arrays."""
+    than the instance or the instance already carries sizes smaller than its arrays
+    (under `jit` / `vmap`, where traced sizes cannot be checked, they are kept as given)."""
     n, m = instance.customer_xy.shape[0], instance.speed.shape[0]
     for name, own, buf in (("num_customers", n, num_customers), ("num_vehicles", m, num_vehicles)):
         if not isinstance(buf, int) or isinstance(buf, bool) or buf < own:
@@ -58,6 +59,9 @@ def pad_instance(
                 f"buffers of {own}); pad the unpadded instance"
             )
     dn, dm = num_customers - n, num_vehicles - m
+    # Sizes it already holds stay (traced under vmap / jit, where they cannot be checked).
+    own_n = n if instance.num_customers is None else instance.num_customers
+    own_m = m if instance.num_vehicles is None else instance.num_vehicles
 
     def rows(x, extra, value):
         x = jnp.asarray(x)
@@ -76,8 +80,8 @@ def pad_instance(
         price=rows(jnp.asarray(instance.price, jnp.float32), dn, fill),
         reveal=rows(jnp.asarray(instance.reveal, jnp.float32), dn, fill),
         speed=speed,
-        num_customers=jnp.asarray(n, jnp.int32),
-        num_vehicles=jnp.asarray(m, jnp.int32),
+        num_customers=jnp.asarray(own_n, jnp.int32),
+        num_vehicles=jnp.asarray(own_m, jnp.int32),
     )
 
 

@@ -16,7 +16,8 @@ now):
   availability time and ending at the depot, where returns cost nothing (the episode
   scores customers only; a vehicle need not come back);
 - one optional client per customer, windows [ready, due] on the start of service
-  (rounded inwards), service times rounded up, travel times dist / V rounded up;
+  (rounded inwards; a window narrower than the rounding becomes its start), service
+  times rounded up, travel times dist / V rounded up;
 - the objective, lexicographic through its scales: the most customers (a prize of
   (price + penalty) x 10^6 each), then the fewest vehicles other than the acting one (a
   fixed cost of 4 x 10^5 each), then distance (in 1/100 km, below either).
@@ -24,10 +25,12 @@ The middle term makes the vehicle that must decide now take the work among equal
 plans. Without it a vehicle at the depot whose plan gave its customers to others chose
 the depot, which ends its day for good when no request is hidden (the environment has no
 "wait a while" action); in a PO view, where the other vehicles see other customers and
-do not follow this vehicle's plan, that retired whole fleets (16 instances at N = 100,
-M = 10, k2 = 20: 9.6 without the term, 69.3 with it; the full view: 88.4 and 87.3).
-Travel is planned at the mean speed: the realised speeds, which only the hindsight
-reference knows, make some planned visits late.
+do not follow this vehicle's plan, that retired whole fleets (16 generated instances at
+N = 100, M = 10, 0.02 s per re-plan, k2 = 20: 2.8 without the term, 77.1 with it; the
+full view: 87.6 and 89.1).
+Travel is planned at the fleet's mean speed V (a heterogeneous fleet's `speed_factors`
+are not used; every fleet of the study is homogeneous): the realised speeds, which only
+the hindsight reference knows, make some planned visits late.
 
 How it is driven: the policy is a `jaxvrp.env.rollout` policy like any other. It reads
 only the observation it is given (so the PO variant cannot see past the vehicle's view)
@@ -122,12 +125,14 @@ def first_stop(replan: Replan) -> int:
     locations = [pyvrp.Location(x=float(a), y=float(b)) for a, b in xy]
     depots = [pyvrp.Depot(location=i) for i in range(1 + num_v)]
     prize = round(replan.price_plus_penalty * PRIZE_SCALE)
+    early = [math.ceil(max(float(cust[c, 3]), 0.0) * SCALE) for c in range(slots.size)]
+    late = [max(math.floor(float(cust[c, 4]) * SCALE), 0) for c in range(slots.size)]
     clients = [
         pyvrp.Client(
             location=1 + num_v + c,
             service_duration=math.ceil(float(cust[c, 5]) * SCALE),
-            tw_early=math.ceil(max(float(cust[c, 3]), 0.0) * SCALE),
-            tw_late=max(math.floor(float(cust[c, 4]) * SCALE), 0),
+            tw_early=early[c],
+            tw_late=max(late[c], early[c]),  # a window narrower than the rounding: its start
             prize=prize,
             required=False,
         )

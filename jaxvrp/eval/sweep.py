@@ -328,6 +328,15 @@ def sweep_instances(
     parallel.check_device_count(num_devices)
     if rolling is not None and num_devices > 1:
         raise ValueError("the rolling-horizon baseline runs on one device (num_devices = 1)")
+    n_set, m_set = (cfg.num_customers, cfg.num_vehicles) if set_sizes is None else set_sizes
+    if rolling is not None and rolling.view != "po":
+        partial = [v for v in rolling_views if (v.k1, v.k2) != (m_set - 1, n_set)]
+        if partial:
+            raise ValueError(
+                "rolling_views below the full view need RollingHorizonPolicy(view='po') "
+                f"(each re-plan on the episode's own view); got view={rolling.view!r} at "
+                f"{[(v.k1, v.k2) for v in partial]}"
+            )
     place, place_batch = (lambda t: t), (lambda t: t)
     if num_devices > 1:
         mesh = parallel.make_mesh(num_devices)
@@ -362,7 +371,8 @@ def sweep_instances(
         else:
             build = compared_policy_builder(p.model, expert.model, greedy)
             params = (p.params, expert.params)
-        jobs.append((p.label, "policy", ("po", p.model), build, params, views, samples))
+        program = ("po", p.model, None if expert is None else expert.model)
+        jobs.append((p.label, "policy", program, build, params, views, samples))
     if baselines:  # deterministic except `random`, which samples from `seed`
         for name, h in heuristic_policies(cfg).items():
             jobs.append((name, "baseline", name, lambda _, h=h: h, None, views, 1))
@@ -469,12 +479,15 @@ def _rolling_view(rolling, config, cache_dir, set_name, view, instances, compute
     if cache_dir is not None:
         settings = {
             "config": dataclasses.asdict(config),
-            "policy": {f: getattr(rolling, f) for f in ("time_limit", "max_iterations", "seed")},
+            "policy": {
+                f: getattr(rolling, f) for f in ("view", "time_limit", "max_iterations", "seed")
+            },
             "k": [view.k1, view.k2],
         }
         key = fingerprint(instances, settings)
         num = int(instances.ready.shape[0])
-        name = f"rolling_{set_tag(set_name)}_I{num}_k{view.k1}-{view.k2}_t{rolling.time_limit}.npz"
+        tag = f"{set_tag(set_name)}_I{num}_{rolling.view}_k{view.k1}-{view.k2}"
+        name = f"rolling_{tag}_t{rolling.time_limit}.npz"
         path = Path(cache_dir) / name
         if path.exists():
             with np.load(path, allow_pickle=False) as data:
@@ -620,9 +633,9 @@ def sweep_set(
         from jaxvrp.eval.rolling import RollingHorizonPolicy
 
         full = dataclasses.replace(config, max_k1=None, max_k2=None)
-        rolling = RollingHorizonPolicy(
-            full, time_limit=settings.rolling_time, max_iterations=settings.rolling_iterations,
-            workers=settings.hindsight_workers,
+        rolling = RollingHorizonPolicy(  # the episode's own view: at (M-1, N) the full one
+            full, view="po", time_limit=settings.rolling_time,
+            max_iterations=settings.rolling_iterations, workers=settings.hindsight_workers,
         )  # fmt: skip
         n, m = (config.num_customers, config.num_vehicles) if set_sizes is None else set_sizes
         rolling_views = [View("full", m - 1, n)]
