@@ -369,7 +369,8 @@ def _evaluate_parser(sub):
         nargs=2,
         metavar=("N", "M"),
         help="pad every set into buffers of N customers and M vehicles: one compiled program "
-        "per method for all sizes (the same results)",
+        "per method for all sizes (files: one per horizon, which is part of the config; "
+        "the same results)",
     )
     p.add_argument("--label", nargs="+", help="names of the runs in tables and plots")
     p.add_argument(

@@ -59,7 +59,8 @@ def read_instance(
     `buffers` (N, M): the instance padded into buffers of N customers and M vehicles
     (`jaxvrp.env.padding`; the file's n <= N and `num_vehicles` <= M), with the config's
     N and M those buffers, so that files of different sizes and generated instances
-    share one compiled program. A missing, malformed or unrepresentable file raises
+    share one compiled program where the rest of their configs agree (a file's horizon
+    is its own). A missing, malformed or unrepresentable file raises
     `ValueError` naming the file and what is wrong; so does `speed_std` > 0 without a
     `key`, or buffers smaller than the file."""
     import vrplib
