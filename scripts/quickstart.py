@@ -17,20 +17,22 @@ from pathlib import Path
 
 from evaluate_runs import evaluate_runs, markdown  # scripts/evaluate_runs.py, beside this file
 
-from jaxvrp import TrainConfig, make_train
+from jaxvrp import ModelConfig, TrainConfig, make_train
 from jaxvrp.cli import enable_compilation_cache
 from jaxvrp.train.plots import plot_runs
 
 PO_K2 = 20
+# The cpu preset's recipe with its former width, 32: in a five-minute budget the narrow
+# model learns faster (width 64 at 140 / 105 iterations, the same time: FO expert 43.4,
+# MACOPO 27.0, against 47.0 and 44.6 here); width 64 wins at the preset's 30 minutes.
+QUICK_MODEL = ModelConfig.small(variant="fast", embed_dim=32, ff_dim=64)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=Path("quickstart"))
-    # The cpu preset's width-64 model, as many iterations as its width-32 model used to
-    # run in the same time (the preset's budget ratio, 2,100 / 3,000).
-    parser.add_argument("--expert-iterations", type=int, default=140)
-    parser.add_argument("--po-iterations", type=int, default=105)
+    parser.add_argument("--expert-iterations", type=int, default=200)
+    parser.add_argument("--po-iterations", type=int, default=150)
     parser.add_argument("--instances", type=int, default=1000, help="fixed evaluation set")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
@@ -39,9 +41,9 @@ def main() -> None:
     out = args.out
     expert_dir, po_dir = out / "expert", out / "macopo-k2-20"
 
-    print(f"[1/3] FO expert: {args.expert_iterations} iterations (cpu preset)", flush=True)
+    print(f"[1/3] FO expert: {args.expert_iterations} iterations (width 32)", flush=True)
     expert_cfg = TrainConfig.preset(
-        "cpu", "expert", iterations=args.expert_iterations, seed=args.seed
+        "cpu", "expert", iterations=args.expert_iterations, seed=args.seed, model=QUICK_MODEL
     )
     make_train(expert_cfg).run(expert_dir, resume=True)
 
@@ -52,6 +54,7 @@ def main() -> None:
         iterations=args.po_iterations,
         k2_range=(PO_K2, PO_K2),
         seed=args.seed + 1,
+        model=QUICK_MODEL,
     )
     make_train(po_cfg, expert_dir).run(po_dir, resume=True)
 
