@@ -24,7 +24,7 @@ from jaxvrp.train.plots import plot_runs
 PO_K2 = 20
 # The cpu preset's recipe with its former width, 32: in a five-minute budget the narrow
 # model learns faster (width 64 at 140 / 105 iterations, the same time: FO expert 43.4,
-# MACOPO 27.0, against 47.0 and 44.6 here); width 64 wins at the preset's 30 minutes.
+# MACOPO 27.0, against 47.0 and 44.0 here); width 64 wins at the preset's 30 minutes.
 QUICK_MODEL = ModelConfig.small(variant="fast", embed_dim=32, ff_dim=64)
 
 
