@@ -118,3 +118,30 @@ def test_rolling_horizon_joins_the_sweep_and_is_cached(tmp_path):
         RollingHorizonPolicy(cfg, time_limit=0)
     with pytest.raises(ValueError, match="view"):
         RollingHorizonPolicy(cfg, view="full")
+
+
+def test_padded_instances_plan_and_replay_as_the_unpadded_ones():
+    """The PyVRP paths read only what belongs to an instance: the rolling horizon (both
+    views) and the hindsight reference score padded instances exactly as unpadded."""
+    from jaxvrp import pad_instance
+    from jaxvrp.eval.hindsight import hindsight_reference
+
+    small, big = (
+        EnvConfig(num_customers=6, num_vehicles=2),
+        EnvConfig(num_customers=8, num_vehicles=3),
+    )
+    plain = jax.vmap(VRPTW(small).generate)(jax.random.split(jax.random.key(9), 3))
+    padded = jax.vmap(lambda x: pad_instance(x, 8, 3, fill=3.0))(plain)
+    scores = []
+    for cfg, inst in ((small, plain), (big, padded)):
+        env = VRPTW(cfg)
+        states, timesteps = jax.vmap(env.init)(inst, jnp.full(3, 1), jnp.full(3, 3))
+        row = []
+        for view in ("po", "fo"):
+            policy = RollingHorizonPolicy(cfg, view=view, time_limit=1.0, max_iterations=20)
+            out = episode_outcomes(*rollout(env, policy, jax.random.key(0), states, timesteps)[::2])
+            row.append(np.asarray(out["reward"]))
+        row.append(hindsight_reference(cfg, inst, 0.05, progress=False)["reward"])
+        scores.append(row)
+    for a, b in zip(*scores, strict=True):
+        np.testing.assert_array_equal(a, b)
