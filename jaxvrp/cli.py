@@ -479,7 +479,7 @@ def _evaluate(args) -> int:
             args.runs, args.file, args.vehicles[0] if args.vehicles else 10,
             speed_std=args.speed_std,
             k2_values=args.k2, hindsight_time=None if limits is None else args.hindsight[0],
-            **common,
+            views=views, **common,
         )  # fmt: skip
     else:
         k2_values = None

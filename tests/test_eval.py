@@ -385,6 +385,14 @@ def test_cli_evaluates_a_file_with_baselines_and_hindsight(tmp_path, capsys):
     (timing,) = [t for t in data["timings"] if t["method"] == "hindsight"]
     assert timing["solver_s_per_instance"] > 0 and timing["late"] == 0
     assert "hindsight" in capsys.readouterr().out
+    # --views replaces the grid for files too (the policy's program is reused)
+    out2 = tmp_path / "views"
+    args = ["evaluate", "cpu-macopo-k20", "--expert", "cpu-expert", "--file", str(path)]
+    args += ["--vehicles", "2", "--views", "1:1", "5:9", "--no-baselines", "--out", str(out2)]
+    assert main([*args, "--no-progress"]) == 0
+    rows = json.loads((out2 / "sweep.json").read_text())["rows"]
+    views = {(r["k1"], r["k2"]) for r in rows if r["method"] == "cpu-macopo-k20"}
+    assert views == {(1, 1), (1, 3)}
     # bad values stop before any compute, with the option named
     assert main(["evaluate", "cpu-expert", "--instances", "0"]) == 2
     assert "--instances must be >= 1" in capsys.readouterr().err

@@ -745,12 +745,14 @@ def file_sweep(
     labels: Sequence[str] | None = None,
     progress: bool = True,
     num_devices: int = 1,
+    views: Sequence[tuple[int, int]] | None = None,
     **rolling,
 ) -> SweepResult:
     """The sweep on instance files (`jaxvrp.read_instance`: Solomon or VRPLIB), one set
     per file named by its stem, each a single instance with `num_vehicles` vehicles
     (speeds drawn from `seed` when `speed_std` > 0); `k2_values` above a file's N are
-    left out for it. Otherwise as `k_sweep`."""
+    left out for it; `views` replaces the grid (clipped per file, as in `k_sweep`).
+    Otherwise as `k_sweep`."""
     from jaxvrp.env.files import read_instance
 
     settings = SweepSettings.create(
@@ -771,5 +773,10 @@ def file_sweep(
         if ks is not None and not ks:
             raise ValueError(f"{path}: no k2 value of the grid is within 1..{n} (N = {n})")
         instances = jax.tree.map(lambda x: x[None], instance)
-        results.append(sweep_set(settings, name, cfg, instances, k_grid(cfg, ks), hindsight_time))
+        if views is None:
+            grid = k_grid(cfg, ks)
+        else:
+            picked = {(min(k1, num_vehicles - 1), min(k2, n)) for k1, k2 in views}
+            grid = [View("view", k1, k2) for k1, k2 in sorted(picked)]
+        results.append(sweep_set(settings, name, cfg, instances, grid, hindsight_time))
     return _merge(results)
