@@ -266,6 +266,13 @@ def summarise(res: dict[str, np.ndarray]) -> dict[str, float]:
     return row
 
 
+def chosen_views(views: Sequence[tuple[int, int]], m: int, n: int) -> list[View]:
+    """The (k1, k2) pairs `views` as sweep views of a set of n customers and m vehicles:
+    k1 clipped to m-1 and k2 to n, duplicates merged, in order."""
+    picked = {(min(k1, m - 1), min(k2, n)) for k1, k2 in views}
+    return [View("view", k1, k2) for k1, k2 in sorted(picked)]
+
+
 # Compiled evaluators by (buffers' config, method, samples, batch, devices, the instances'
 # pytree: padded or not): see `sweep_instances`.
 _PROGRAMS: dict[tuple, Any] = {}
@@ -718,8 +725,7 @@ def k_sweep(
         if views is None:
             grid = k_grid(cfg, ks)
         else:
-            picked = {(min(k1, fleet - 1), min(k2, size)) for k1, k2 in views}
-            grid = [View("view", k1, k2) for k1, k2 in sorted(picked)]
+            grid = chosen_views(views, fleet, size)
         limit = hindsight_time.get(size) if isinstance(hindsight_time, dict) else hindsight_time
         results.append(
             sweep_set(settings, f"N={size}, M={cfg.num_vehicles}", cfg,
@@ -776,7 +782,6 @@ def file_sweep(
         if views is None:
             grid = k_grid(cfg, ks)
         else:
-            picked = {(min(k1, num_vehicles - 1), min(k2, n)) for k1, k2 in views}
-            grid = [View("view", k1, k2) for k1, k2 in sorted(picked)]
+            grid = chosen_views(views, num_vehicles, n)
         results.append(sweep_set(settings, name, cfg, instances, grid, hindsight_time))
     return _merge(results)
