@@ -92,9 +92,12 @@ evaluate() {
   local labels=(fo-n50-m10 fo-n50-m5 fo-n100-m10 fo-mixed macopo-mixed)
   local common=(--label "${labels[@]}" --expert "$RUNS/expert-mixed" --views 99:100 99:20 --workers 2)
   # Every policy at the four settings, 1,000 fixed instances: the full view and k2 = 20.
+  # The hindsight reference on these instances (seed 12345) is the reproduction's
+  # (benchmarks/results/reproduction/sweep and sweep-m5, 0.3 / 1.0 s); the rolling sweeps
+  # below have it on their 200.
   for m in 5 10; do
     jaxvrp evaluate "${runs[@]}" "${common[@]}" --sizes 50 100 --vehicles "$m" \
-      --instances 1000 --hindsight 0.3 1.0 --out "$OUT/main-m$m"
+      --instances 1000 --out "$OUT/main-m$m"
   done
   # The rolling-horizon baseline (0.02 s per re-plan) on 200 of them, with every policy.
   for m in 5 10; do

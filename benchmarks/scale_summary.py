@@ -7,6 +7,8 @@ output folders (sweep.json and rewards.npz):
     python benchmarks/scale_summary.py seeds DIR A_TEMPLATE B_TEMPLATE --seeds 1 2 3 [--view K1:K2]
         # the same for A_TEMPLATE.format(seed=s) - B_TEMPLATE.format(seed=s), each seed
         # and all seeds pooled (the mean over seeds of each instance's difference)
+    python benchmarks/scale_summary.py speed DIR [DIR ...]
+        # per set and method: compile time, run time, decisions per second of the sweep
 
 A view is "K1:K2" as in the rows (k1 = M-1 and k2 = N is the full view, written "full").
 """
@@ -100,6 +102,35 @@ def seeds(folder: Path, a: str, b: str, seed_list: list[int], view: str | None) 
     return out
 
 
+def speed(folders: list[Path]) -> str:
+    """Decisions per second of each method's sweep: the decisions its episodes took
+    (mean per episode x instances, summed over the views it ran) over its run time,
+    compile time apart. Methods the sweep reused from a cache (hindsight, rolling
+    horizon) report their solver time per instance, or that they were cached, instead."""
+    lines = []
+    for folder in folders:
+        data = json.loads((folder / "sweep.json").read_text())
+        lines += [
+            f"\n{folder}\n",
+            "| set | method | views | instances | compile s | run s | decisions/s |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for t in data["timings"]:
+            rows = [r for r in data["rows"] if r["set"] == t["set"] and r["method"] == t["method"]]
+            if "solver_s_per_instance" in t:
+                rate = f"{t['solver_s_per_instance']:.3f} s per instance (solver)"
+            elif t.get("cached"):
+                rate = "cached by an earlier run"
+            else:
+                decisions = sum(r["decisions"] for r in rows) * t["instances"]
+                rate = f"{decisions / t['run_s']:,.0f}" if t["run_s"] > 0 else "n/a"
+            lines.append(
+                f"| {t['set']} | {t['method']} | {t.get('views_run', len(rows))} | "
+                f"{t['instances']} | {t['compile_s']:.1f} | {t['run_s']:.1f} | {rate} |"
+            )
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -116,8 +147,12 @@ def main() -> None:
     s.add_argument("b")
     s.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     s.add_argument("--view")
+    v = sub.add_parser("speed")
+    v.add_argument("folders", nargs="+", type=Path)
     args = parser.parse_args()
-    if args.command == "table":
+    if args.command == "speed":
+        print(speed(args.folders))
+    elif args.command == "table":
         print(table(args.folders))
     elif args.command == "paired":
         print("| set | view | difference | mean | 95% CI | instances |\n|---|---|---|---|---|---|")
