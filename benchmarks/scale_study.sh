@@ -60,6 +60,8 @@ transformer() {  # the same budget in instances for both variants, at N = 20, M 
   train "$RUNS/small-transformer" "${small[@]}" --model.variant transformer
 }
 
+# The pairs and the ablation: 400 x 256 = 102k instances per run (the reproduction's
+# curves at N = 50, M = 10 flatten after 25k; the 15 runs take about 2.5 h on 2 cores).
 pairs() {  # MACOPO against MAPG at k2 = 20 (k1 = M-1) where the view costs the most
   for seed in 1 2 3; do
     for setting in m5 n100; do
@@ -69,9 +71,9 @@ pairs() {  # MACOPO against MAPG at k2 = 20 (k1 = M-1) where the view costs the 
         env=(--env.num-customers 100 --env.num-vehicles 10 --k1-range 9 9); expert="$RUNS/expert-n100"
       fi
       train "$RUNS/macopo-$setting-k20-s$seed" --stage macopo --expert "$expert" "${env[@]}" \
-        --k2-range 20 20 --seed "$seed" --iterations 800
+        --k2-range 20 20 --seed "$seed" --iterations 400
       train "$RUNS/mapg-$setting-k20-s$seed" --stage mapg "${env[@]}" --k2-range 20 20 \
-        --seed "$seed" --iterations 800
+        --seed "$seed" --iterations 400
     done
   done
 }
@@ -80,7 +82,7 @@ ablation() {  # the literal eq. 19: beta1 held against H(mu~ || pi) instead of K
   for seed in 1 2 3; do
     train "$RUNS/macopo-ce-m5-k20-s$seed" --stage macopo --expert "${EXPERT_M5:-$RUNS/expert-m5-d64}" \
       --env.num-customers 50 --env.num-vehicles 5 --k1-range 4 4 --k2-range 20 20 \
-      --divergence cross_entropy --seed "$seed" --iterations 800
+      --divergence cross_entropy --seed "$seed" --iterations 400
   done
 }
 
