@@ -49,9 +49,11 @@ experts() {
   train "$RUNS/expert-mixed" --stage expert "${MIXED[@]}" --seed 0
 }
 
-mixed() {  # k1 = M-1 of each instance (clamped), k2 ~ U(10, 50) clamped to its n
+# k1 = M-1 of each instance (clamped), k2 ~ U(10, 50) clamped to its n. MACOPO plays the
+# expert beside the policy: 62 instances/s here, so 500 x 256 instances take about 35 min.
+mixed() {
   train "$RUNS/macopo-mixed-k2" --stage macopo --expert "$RUNS/expert-mixed" "${MIXED[@]}" \
-    --k1-range 24 24 --k2-range 10 50 --seed 1 --iterations 1000
+    --k1-range 24 24 --k2-range 10 50 --seed 1 --iterations 500
 }
 
 transformer() {  # the same budget in instances for both variants, at N = 20, M = 4
