@@ -9,7 +9,8 @@
 #   bash benchmarks/scale_study.sh transformer  # the transformer variant against fast, N = 20
 #   bash benchmarks/scale_study.sh pairs        # MACOPO / MAPG at k2 = 20, three seeds, two settings
 #   bash benchmarks/scale_study.sh ablation     # MACOPO with beta1 held against the cross-entropy
-#   bash benchmarks/scale_study.sh evaluate     # the study's sweeps (benchmarks/RESULTS.md)
+#   bash benchmarks/scale_study.sh evaluate     # the study's sweeps (benchmarks/RESULTS.md); or
+#     evaluate-main (experts and mixed runs), evaluate-pairs, evaluate-transformer alone
 #   bash benchmarks/scale_study.sh all          # every part, in this order
 #
 # RUNS (default runs/scale) holds the run directories. On a 2-core CPU every run uses the
@@ -90,7 +91,7 @@ ablation() {  # the literal eq. 19: beta1 held against H(mu~ || pi) instead of K
 
 OUT=${OUT:-benchmarks/results/scale}
 
-evaluate() {
+evaluate_main() {  # needs the experts and the mixed runs
   local m5=${EXPERT_M5:-$RUNS/expert-m5-d64}
   local runs=(cpu-expert "$m5" "$RUNS/expert-n100" "$RUNS/expert-mixed" "$RUNS/macopo-mixed-k2")
   local labels=(fo-n50-m10 fo-n50-m5 fo-n100-m10 fo-mixed macopo-mixed)
@@ -116,6 +117,16 @@ evaluate() {
       --file "$solomon/R101.txt" "$solomon/RC101.txt" --vehicles 25 --views 24:100 24:20 \
       --hindsight 5 --rolling-horizon 0.05 --rolling-k2 20 --workers 2 --out "$OUT/solomon"
   fi
+  # The scale-up: the mixed-size PO policy (k2 = 20) and FO expert at N = 200, 500, 1,000.
+  jaxvrp evaluate "$RUNS/macopo-mixed-k2" --label macopo-mixed --expert "$RUNS/expert-mixed" \
+    --sizes 200 500 --vehicles 40 100 --views 24:20 9:20 --instances 100 --hindsight 5 10 \
+    --workers 2 --out "$OUT/scale-up"
+  jaxvrp evaluate "$RUNS/macopo-mixed-k2" --label macopo-mixed --expert "$RUNS/expert-mixed" \
+    --sizes 1000 --vehicles 200 --views 24:20 9:20 --instances 100 --out "$OUT/scale-up-1000"
+}
+
+evaluate_pairs() {  # needs the pairs and the ablation
+  local m5=${EXPERT_M5:-$RUNS/expert-m5-d64}
   # MACOPO against MAPG at k2 = 20 (three seeds; the cross-entropy ablation beside at M = 5).
   local pairs_m5=() pairs_n100=()
   for seed in 1 2 3; do
@@ -127,16 +138,13 @@ evaluate() {
   jaxvrp evaluate "${pairs_n100[@]}" --label $(for r in "${pairs_n100[@]}"; do basename "$r"; done) \
     --expert "$RUNS/expert-n100" --sizes 100 --vehicles 10 --views 9:20 9:100 --instances 1000 \
     --out "$OUT/pairs-n100"
+}
+
+evaluate_transformer() {
   # The transformer variant against fast at N = 20, M = 4.
   jaxvrp evaluate "$RUNS/small-transformer" "$RUNS/small-fast" --label transformer fast \
     --expert "$RUNS/small-fast" --sizes 20 --vehicles 4 --views 3:20 --instances 1000 \
     --out "$OUT/transformer"
-  # The scale-up: the mixed-size PO policy (k2 = 20) and FO expert at N = 200, 500, 1,000.
-  jaxvrp evaluate "$RUNS/macopo-mixed-k2" --label macopo-mixed --expert "$RUNS/expert-mixed" \
-    --sizes 200 500 --vehicles 40 100 --views 24:20 9:20 --instances 100 --hindsight 5 10 \
-    --workers 2 --out "$OUT/scale-up"
-  jaxvrp evaluate "$RUNS/macopo-mixed-k2" --label macopo-mixed --expert "$RUNS/expert-mixed" \
-    --sizes 1000 --vehicles 200 --views 24:20 9:20 --instances 100 --out "$OUT/scale-up-1000"
 }
 
 case "${1:-}" in
@@ -146,10 +154,13 @@ case "${1:-}" in
   transformer) transformer ;;
   pairs) pairs ;;
   ablation) ablation ;;
-  evaluate) evaluate ;;
-  all) widths; experts; mixed; transformer; pairs; ablation; evaluate ;;
+  evaluate) evaluate_main; evaluate_pairs; evaluate_transformer ;;
+  evaluate-main) evaluate_main ;;
+  evaluate-pairs) evaluate_pairs ;;
+  evaluate-transformer) evaluate_transformer ;;
+  all) widths; experts; mixed; transformer; pairs; ablation; evaluate_main; evaluate_pairs; evaluate_transformer ;;
   *)
-    echo "usage: $0 widths|experts|mixed|transformer|pairs|ablation|evaluate|all" >&2
+    echo "usage: $0 widths|experts|mixed|transformer|pairs|ablation|evaluate[-main|-pairs|-transformer]|all" >&2
     exit 2
     ;;
 esac
