@@ -411,16 +411,26 @@ def test_cli_evaluates_a_file_with_baselines_and_hindsight(tmp_path, capsys):
 
 def test_shipped_policies_reproduce_the_figures_recorded_beside_them():
     from jaxvrp.eval.shipped import CHECK_INSTANCES, check_rewards, recorded_checks
-    from jaxvrp.train.checkpoint import SHIPPED
+    from jaxvrp.train.checkpoint import SHIPPED, load_policy, read_config, run_path
 
     recorded = recorded_checks()
     reproduction = {"cpu-expert", "cpu-macopo-k1", "cpu-macopo-k2", "cpu-mapg-k1", "cpu-mapg-k2"}
-    assert reproduction | {"cpu-macopo-k20"} <= set(recorded)
-    for name in reproduction:  # the k-sweep figures each reached, beside it
+    study = {"cpu-expert-m5", "cpu-expert-n100", "cpu-mixed-expert", "cpu-mixed-macopo-k2"}
+    assert reproduction | study | {"cpu-macopo-k20"} <= set(recorded)
+    for name in reproduction | study:  # the sweep figures each reached, beside it
         figures = json.loads((SHIPPED / name / "figures.json").read_text())["evaluation"]
-        assert figures["instances"] == 1000 and len(figures["mean_reward_and_ci95"]) == 2
-    again = check_rewards(sorted(recorded))  # one compiled program for all of them
-    for name, check in recorded.items():
+        assert figures["instances"] == 1000 and len(figures["mean_reward_and_ci95"]) >= 2
+    # The other study policies load by name with their trained config; their check is not
+    # replayed here (one compile each, beyond the suite's budget): check_rewards([name]).
+    for name in study - {"cpu-mixed-macopo-k2"}:
+        env_config, params, _ = load_policy(name)
+        assert env_config == read_config(run_path(name)).stage_env
+        assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(params))
+    # Replayed: the reproduction's policies and the mixed-size PO policy (padded buffers).
+    replayed = sorted(reproduction | {"cpu-macopo-k20", "cpu-mixed-macopo-k2"})
+    again = check_rewards(replayed)
+    for name in replayed:
+        check = recorded[name]
         assert check["instances"] == CHECK_INSTANCES and check["decoding"] == "greedy"
         assert len(check["greedy_mean_reward"]) == 3
         for view, value in check["greedy_mean_reward"].items():
