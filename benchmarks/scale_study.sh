@@ -7,7 +7,7 @@
 #   bash benchmarks/scale_study.sh experts      # FO experts at N = 100, M = 10 and on mixed sizes
 #   bash benchmarks/scale_study.sh mixed        # MACOPO PO policy on mixed sizes, k2 ~ U(10, 50)
 #   bash benchmarks/scale_study.sh transformer  # the transformer variant against fast, N = 20
-#   bash benchmarks/scale_study.sh pairs        # MACOPO / MAPG at k2 = 20, three seeds, two settings
+#   bash benchmarks/scale_study.sh pairs [m5|n100]  # MACOPO / MAPG at k2 = 20, three seeds, two settings
 #   bash benchmarks/scale_study.sh ablation     # MACOPO with beta1 held against the cross-entropy
 #   bash benchmarks/scale_study.sh evaluate     # the study's sweeps (benchmarks/RESULTS.md); or
 #     evaluate-main (experts and mixed runs), evaluate-pairs, evaluate-transformer alone
@@ -66,13 +66,15 @@ transformer() {  # the same budget in instances for both variants, at N = 20, M 
 # The pairs and the ablation: 400 x 256 = 102k instances per run (the reproduction's
 # curves at N = 50, M = 10 flatten after 25k; the 15 runs take about 2.5 h on 2 cores).
 pairs() {  # MACOPO against MAPG at k2 = 20 (k1 = M-1) where the view costs the most
-  for seed in 1 2 3; do
-    for setting in m5 n100; do
-      if [ "$setting" = m5 ]; then
-        env=(--env.num-customers 50 --env.num-vehicles 5 --k1-range 4 4); expert="${EXPERT_M5:-$RUNS/expert-m5-d64}"
-      else
-        env=(--env.num-customers 100 --env.num-vehicles 10 --k1-range 9 9); expert="$RUNS/expert-n100"
-      fi
+  local settings=("$@")
+  [ ${#settings[@]} -eq 0 ] && settings=(m5 n100)
+  for setting in "${settings[@]}"; do
+    if [ "$setting" = m5 ]; then
+      env=(--env.num-customers 50 --env.num-vehicles 5 --k1-range 4 4); expert="${EXPERT_M5:-$RUNS/expert-m5-d64}"
+    else
+      env=(--env.num-customers 100 --env.num-vehicles 10 --k1-range 9 9); expert="$RUNS/expert-n100"
+    fi
+    for seed in 1 2 3; do
       train "$RUNS/macopo-$setting-k20-s$seed" --stage macopo --expert "$expert" "${env[@]}" \
         --k2-range 20 20 --seed "$seed" --iterations 400
       train "$RUNS/mapg-$setting-k20-s$seed" --stage mapg "${env[@]}" --k2-range 20 20 \
@@ -152,7 +154,7 @@ case "${1:-}" in
   experts) experts ;;
   mixed) mixed ;;
   transformer) transformer ;;
-  pairs) pairs ;;
+  pairs) shift; pairs "$@" ;;
   ablation) ablation ;;
   evaluate) evaluate_main; evaluate_pairs; evaluate_transformer ;;
   evaluate-main) evaluate_main ;;

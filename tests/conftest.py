@@ -11,9 +11,16 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # XLA's CPU backend at optimisation level 0 (JAXVRP_TEST_XLA_OPT, unless XLA_FLAGS sets
 # one) compiles them faster (a third off tests/test_policy.py on a 2-core host). The
 # rules tested hold at any level; the benchmarks keep XLA's default.
+# XLA:CPU's fusion emitters off as well (JAXVRP_TEST_XLA_FUSION_EMITTERS=true keeps them):
+# the older loop emitters compile the suite's programs two to three times faster (a
+# training chunk at N = 6: 16 s -> 8 s on a 2-core host) and run them no slower.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     level = os.environ.get("JAXVRP_TEST_XLA_OPT", "0")
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level={level}"
+    os.environ["XLA_FLAGS"] = flags.strip()
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    emitters = os.environ.get("JAXVRP_TEST_XLA_FUSION_EMITTERS", "false")
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_cpu_use_fusion_emitters={emitters}"
     os.environ["XLA_FLAGS"] = flags.strip()
 
 import jax

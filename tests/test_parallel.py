@@ -184,8 +184,10 @@ def test_a_two_process_run_trains_and_only_process_0_writes(stages, tmp_path):
         "--model.ff-dim", "8", "--model.num-heads", "2",
     ]  # fmt: skip
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAXVRP_COMPILATION_CACHE": "off"}
-    # one device per process: the suite's compile setting only, not its device count
-    opt = [f for f in os.environ.get("XLA_FLAGS", "").split() if "optimization_level" in f]
+    # one device per process: the suite's compile settings only, not its device count
+    compile_flags = ("optimization_level", "fusion_emitters")
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    opt = [f for f in flags if any(c in f for c in compile_flags)]
     env["XLA_FLAGS"] = " ".join(opt)
     port = _free_port()
     join = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id"]
