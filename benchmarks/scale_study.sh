@@ -57,10 +57,14 @@ mixed() {
     --k1-range 24 24 --k2-range 10 50 --seed 1 --iterations 500
 }
 
-transformer() {  # the same budget in instances for both variants, at N = 20, M = 4
-  local small=(--stage expert --env.num-customers 20 --env.num-vehicles 4 --seed 0 --iterations 1500)
-  train "$RUNS/small-fast" "${small[@]}" --model.variant fast
-  train "$RUNS/small-transformer" "${small[@]}" --model.variant transformer
+# The same budget in instances for both variants at N = 20, M = 4: 400 x 256 = 102k
+# (the transformer trains at 80 instances/s on 2 cores, a tenth of fast's pace); and fast
+# at 1,500 iterations, to show where the curve goes.
+transformer() {
+  local small=(--stage expert --env.num-customers 20 --env.num-vehicles 4 --seed 0)
+  train "$RUNS/small-fast" "${small[@]}" --model.variant fast --iterations 400
+  train "$RUNS/small-transformer" "${small[@]}" --model.variant transformer --iterations 400
+  train "$RUNS/small-fast-long" "${small[@]}" --model.variant fast --iterations 1500
 }
 
 # The pairs and the ablation: 400 x 256 = 102k instances per run (the reproduction's
@@ -127,25 +131,36 @@ evaluate_main() {  # needs the experts and the mixed runs
     --sizes 1000 --vehicles 200 --views 24:20 9:20 --instances 100 --out "$OUT/scale-up-1000"
 }
 
-evaluate_pairs() {  # needs the pairs and the ablation
+evaluate_pairs() {  # needs the pairs and the ablation; evaluate-pairs [m5|n100]
+  local settings=("$@")
+  [ ${#settings[@]} -eq 0 ] && settings=(m5 n100)
   local m5=${EXPERT_M5:-$RUNS/expert-m5-d64}
   # MACOPO against MAPG at k2 = 20 (three seeds; the cross-entropy ablation beside at M = 5).
-  local pairs_m5=() pairs_n100=()
-  for seed in 1 2 3; do
-    pairs_m5+=("$RUNS/macopo-m5-k20-s$seed" "$RUNS/mapg-m5-k20-s$seed" "$RUNS/macopo-ce-m5-k20-s$seed")
-    pairs_n100+=("$RUNS/macopo-n100-k20-s$seed" "$RUNS/mapg-n100-k20-s$seed")
+  for setting in "${settings[@]}"; do
+    local runs=()
+    for seed in 1 2 3; do
+      runs+=("$RUNS/macopo-$setting-k20-s$seed" "$RUNS/mapg-$setting-k20-s$seed")
+      [ "$setting" = m5 ] && runs+=("$RUNS/macopo-ce-m5-k20-s$seed")
+    done
+    local labels=()
+    for r in "${runs[@]}"; do labels+=("$(basename "$r")"); done
+    if [ "$setting" = m5 ]; then
+      jaxvrp evaluate "${runs[@]}" --label "${labels[@]}" --expert "$m5" --sizes 50 --vehicles 5 \
+        --views 4:20 4:50 --instances 1000 --out "$OUT/pairs-m5"
+    else
+      jaxvrp evaluate "${runs[@]}" --label "${labels[@]}" --expert "$RUNS/expert-n100" \
+        --sizes 100 --vehicles 10 --views 9:20 9:100 --instances 1000 \
+        --out "$OUT/pairs-n100"
+    fi
   done
-  jaxvrp evaluate "${pairs_m5[@]}" --label $(for r in "${pairs_m5[@]}"; do basename "$r"; done) \
-    --expert "$m5" --sizes 50 --vehicles 5 --views 4:20 4:50 --instances 1000 --out "$OUT/pairs-m5"
-  jaxvrp evaluate "${pairs_n100[@]}" --label $(for r in "${pairs_n100[@]}"; do basename "$r"; done) \
-    --expert "$RUNS/expert-n100" --sizes 100 --vehicles 10 --views 9:20 9:100 --instances 1000 \
-    --out "$OUT/pairs-n100"
 }
 
 evaluate_transformer() {
-  # The transformer variant against fast at N = 20, M = 4.
-  jaxvrp evaluate "$RUNS/small-transformer" "$RUNS/small-fast" --label transformer fast \
-    --expert "$RUNS/small-fast" --sizes 20 --vehicles 4 --views 3:20 --instances 1000 \
+  # The transformer variant against fast at N = 20, M = 4 (their greedy rewards after the
+  # same 102k instances; fast after 384k beside), with the hindsight reference (0.3 s).
+  jaxvrp evaluate "$RUNS/small-transformer" "$RUNS/small-fast" "$RUNS/small-fast-long" \
+    --label transformer fast fast-long --expert "$RUNS/small-fast-long" --sizes 20 \
+    --vehicles 4 --views 3:20 --instances 1000 --hindsight 0.3 --workers 2 \
     --out "$OUT/transformer"
 }
 
@@ -158,7 +173,7 @@ case "${1:-}" in
   ablation) ablation ;;
   evaluate) evaluate_main; evaluate_pairs; evaluate_transformer ;;
   evaluate-main) evaluate_main ;;
-  evaluate-pairs) evaluate_pairs ;;
+  evaluate-pairs) shift; evaluate_pairs "$@" ;;
   evaluate-transformer) evaluate_transformer ;;
   all) widths; experts; mixed; transformer; pairs; ablation; evaluate_main; evaluate_pairs; evaluate_transformer ;;
   *)

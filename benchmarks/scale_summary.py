@@ -9,6 +9,9 @@ output folders (sweep.json and rewards.npz):
         # and all seeds pooled (the mean over seeds of each instance's difference)
     python benchmarks/scale_summary.py speed DIR [DIR ...]
         # per set and method: compile time, run time, decisions per second of the sweep
+    python benchmarks/scale_summary.py curves RUN [RUN ...] [--windows 10]
+        # training runs (their metrics.jsonl): mean training reward in equal windows of
+        # instances seen, the last window's, and the wall time of the training chunks
 
 A view is "K1:K2" as in the rows (k1 = M-1 and k2 = N is the full view, written "full").
 """
@@ -16,6 +19,7 @@ A view is "K1:K2" as in the rows (k1 = M-1 and k2 = N is the full view, written 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 from pathlib import Path
 
@@ -131,6 +135,40 @@ def speed(folders: list[Path]) -> str:
     return "\n".join(lines)
 
 
+def curves(runs: list[Path], windows: int) -> str:
+    """Each run's mean training reward (the sampled episodes of its batches) in equal
+    windows of instances seen (the longest run's count split in `windows`), so runs
+    compare per instance; and its training wall time: each chunk's instances over its
+    measured throughput (the first chunk includes the compile), and the instances over
+    the median chunk's throughput (what the run takes with nothing else on the host: a
+    chunk paused or slowed by other work is an outlier the median ignores)."""
+    table = {}
+    for run in runs:
+        rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+        seen = np.array([r["instances"] for r in rows], float)
+        reward = np.array([r["reward"] for r in rows], float)
+        rate = np.array([r["chunk_instances_per_s"] for r in rows], float)
+        wall = float(np.sum(np.diff(seen, prepend=0.0) / rate))
+        table[run.name] = (seen, reward, wall, seen[-1] / float(np.median(rate)))
+    size = max(v[0][-1] for v in table.values())
+    edges = [size * b / windows for b in range(windows + 1)]
+    head = " | ".join(f"to {edges[b + 1] / 1000:,.0f}k" for b in range(windows))
+    lines = [
+        f"| run | instances | wall min | at median rate min | {head} |",
+        "|---|---|---|---|" + "---|" * windows,
+    ]
+    for name, (seen, reward, wall, typical) in table.items():
+        cells = []
+        for lo, hi in itertools.pairwise(edges):
+            inside = (seen > lo) & (seen <= hi)
+            cells.append(f"{np.mean(reward[inside]):.2f}" if inside.any() else "-")
+        lines.append(
+            f"| {name} | {seen[-1]:,.0f} | {wall / 60:.1f} | {typical / 60:.1f} | "
+            f"{' | '.join(cells)} |"
+        )
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -149,8 +187,13 @@ def main() -> None:
     s.add_argument("--view")
     v = sub.add_parser("speed")
     v.add_argument("folders", nargs="+", type=Path)
+    c = sub.add_parser("curves")
+    c.add_argument("runs", nargs="+", type=Path)
+    c.add_argument("--windows", type=int, default=10)
     args = parser.parse_args()
-    if args.command == "speed":
+    if args.command == "curves":
+        print(curves(args.runs, args.windows))
+    elif args.command == "speed":
         print(speed(args.folders))
     elif args.command == "table":
         print(table(args.folders))
