@@ -129,6 +129,10 @@ evaluate_main() {  # needs the experts and the mixed runs
     --workers 2 --out "$OUT/scale-up"
   jaxvrp evaluate "$RUNS/macopo-mixed-k2" --label macopo-mixed --expert "$RUNS/expert-mixed" \
     --sizes 1000 --vehicles 200 --views 24:20 9:20 --instances 100 --out "$OUT/scale-up-1000"
+  # The FO expert against the rules with its full view (k1 = M-1, k2 = N), same instances.
+  jaxvrp evaluate "$RUNS/expert-mixed" --label fo-mixed --expert "$RUNS/expert-mixed" \
+    --sizes 200 500 1000 --vehicles 40 100 200 --views 999:1000 --instances 100 \
+    --out "$OUT/scale-up-fo"
 }
 
 evaluate_pairs() {  # needs the pairs and the ablation; evaluate-pairs [m5|n100]
