@@ -67,22 +67,26 @@ transformer() {
   train "$RUNS/small-fast-long" "${small[@]}" --model.variant fast --iterations 1500
 }
 
-# The pairs and the ablation: 400 x 256 = 102k instances per run (the reproduction's
-# curves at N = 50, M = 10 flatten after 25k; the 15 runs take about 2.5 h on 2 cores).
+# The pairs and the ablation at N = 50, M = 5: 400 x 256 = 102k instances per run (the
+# reproduction's curves at N = 50, M = 10 flatten after 25k; MACOPO trains at 460
+# instances/s there, 4 min a run). At N = 100, M = 10, 200 x 256 = 51k instances per run
+# (the instances cost 2 to 4 times more; the six runs fit one hour of the 2-core host).
 pairs() {  # MACOPO against MAPG at k2 = 20 (k1 = M-1) where the view costs the most
   local settings=("$@")
   [ ${#settings[@]} -eq 0 ] && settings=(m5 n100)
   for setting in "${settings[@]}"; do
     if [ "$setting" = m5 ]; then
       env=(--env.num-customers 50 --env.num-vehicles 5 --k1-range 4 4); expert="${EXPERT_M5:-$RUNS/expert-m5-d64}"
+      iterations=400
     else
       env=(--env.num-customers 100 --env.num-vehicles 10 --k1-range 9 9); expert="$RUNS/expert-n100"
+      iterations=200
     fi
     for seed in 1 2 3; do
       train "$RUNS/macopo-$setting-k20-s$seed" --stage macopo --expert "$expert" "${env[@]}" \
-        --k2-range 20 20 --seed "$seed" --iterations 400
+        --k2-range 20 20 --seed "$seed" --iterations "$iterations"
       train "$RUNS/mapg-$setting-k20-s$seed" --stage mapg "${env[@]}" --k2-range 20 20 \
-        --seed "$seed" --iterations 400
+        --seed "$seed" --iterations "$iterations"
     done
   done
 }
