@@ -10,7 +10,8 @@
 #   bash benchmarks/scale_study.sh pairs [m5|n100]  # MACOPO / MAPG at k2 = 20, three seeds, two settings
 #   bash benchmarks/scale_study.sh ablation     # MACOPO with beta1 held against the cross-entropy
 #   bash benchmarks/scale_study.sh evaluate     # the study's sweeps (benchmarks/RESULTS.md); or
-#     evaluate-main (experts and mixed runs), evaluate-pairs, evaluate-transformer alone
+#     evaluate-main (experts and mixed runs), evaluate-pairs [m5|n100], evaluate-ablation,
+#     evaluate-transformer alone
 #   bash benchmarks/scale_study.sh all          # every part, in this order
 #
 # RUNS (default runs/scale) holds the run directories. On a 2-core CPU every run uses the
@@ -139,16 +140,15 @@ evaluate_main() {  # needs the experts and the mixed runs
     --out "$OUT/scale-up-fo"
 }
 
-evaluate_pairs() {  # needs the pairs and the ablation; evaluate-pairs [m5|n100]
+evaluate_pairs() {  # needs the pairs; evaluate-pairs [m5|n100]
   local settings=("$@")
   [ ${#settings[@]} -eq 0 ] && settings=(m5 n100)
   local m5=${EXPERT_M5:-$RUNS/expert-m5-d64}
-  # MACOPO against MAPG at k2 = 20 (three seeds; the cross-entropy ablation beside at M = 5).
+  # MACOPO against MAPG at k2 = 20, three seeds each, on the setting's 1,000 instances.
   for setting in "${settings[@]}"; do
     local runs=()
     for seed in 1 2 3; do
       runs+=("$RUNS/macopo-$setting-k20-s$seed" "$RUNS/mapg-$setting-k20-s$seed")
-      [ "$setting" = m5 ] && runs+=("$RUNS/macopo-ce-m5-k20-s$seed")
     done
     local labels=()
     for r in "${runs[@]}"; do labels+=("$(basename "$r")"); done
@@ -161,6 +161,16 @@ evaluate_pairs() {  # needs the pairs and the ablation; evaluate-pairs [m5|n100]
         --out "$OUT/pairs-n100"
     fi
   done
+}
+
+evaluate_ablation() {  # the cross-entropy runs beside today's MACOPO, the same instances
+  local runs=() labels=()
+  for seed in 1 2 3; do
+    runs+=("$RUNS/macopo-ce-m5-k20-s$seed" "$RUNS/macopo-m5-k20-s$seed")
+  done
+  for r in "${runs[@]}"; do labels+=("$(basename "$r")"); done
+  jaxvrp evaluate "${runs[@]}" --label "${labels[@]}" --expert "${EXPERT_M5:-$RUNS/expert-m5-d64}" \
+    --sizes 50 --vehicles 5 --views 4:20 4:50 --instances 1000 --out "$OUT/ablation-m5"
 }
 
 evaluate_transformer() {
@@ -179,13 +189,17 @@ case "${1:-}" in
   transformer) transformer ;;
   pairs) shift; pairs "$@" ;;
   ablation) ablation ;;
-  evaluate) evaluate_main; evaluate_pairs; evaluate_transformer ;;
+  evaluate) evaluate_main; evaluate_pairs; evaluate_ablation; evaluate_transformer ;;
   evaluate-main) evaluate_main ;;
   evaluate-pairs) shift; evaluate_pairs "$@" ;;
+  evaluate-ablation) evaluate_ablation ;;
   evaluate-transformer) evaluate_transformer ;;
-  all) widths; experts; mixed; transformer; pairs; ablation; evaluate_main; evaluate_pairs; evaluate_transformer ;;
+  all)
+    widths; experts; mixed; transformer; pairs; ablation
+    evaluate_main; evaluate_pairs; evaluate_ablation; evaluate_transformer
+    ;;
   *)
-    echo "usage: $0 widths|experts|mixed|transformer|pairs|ablation|evaluate[-main|-pairs|-transformer]|all" >&2
+    echo "usage: $0 widths|experts|mixed|transformer|pairs|ablation|evaluate[-main|-pairs|-ablation|-transformer]|all" >&2
     exit 2
     ;;
 esac
