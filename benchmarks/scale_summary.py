@@ -11,7 +11,7 @@ output folders (sweep.json and rewards.npz):
         # per set and method: compile time, run time, decisions per second of the sweep
     python benchmarks/scale_summary.py curves RUN [RUN ...] [--windows 10]
         # training runs (their metrics.jsonl): mean training reward in equal windows of
-        # instances seen, the last window's, and the wall time of the training chunks
+        # instances seen, and the wall time of the training chunks
 
 A view is "K1:K2" as in the rows (k1 = M-1 and k2 = N is the full view, written "full").
 """

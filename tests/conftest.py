@@ -7,23 +7,23 @@ import os
 # The suite runs in two pytest-xdist workers (pyproject addopts): on a GPU, two processes
 # that each preallocate most of its memory would not fit.
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-# The suite's programs are tiny and compiled once each, so compiling is most of its time:
-# XLA's CPU backend at optimisation level 0 (JAXVRP_TEST_XLA_OPT, unless XLA_FLAGS sets
-# one) compiles them faster (a third off tests/test_policy.py on a 2-core host). The
-# rules tested hold at any level; the benchmarks keep XLA's default.
-# XLA:CPU's fusion emitters off as well (JAXVRP_TEST_XLA_FUSION_EMITTERS=true keeps them):
-# the older loop emitters compile the suite's programs two to three times faster (a
-# training chunk at N = 6: 16 s -> 8 s on a 2-core host) and run them no slower.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    level = os.environ.get("JAXVRP_TEST_XLA_OPT", "0")
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level={level}"
-    os.environ["XLA_FLAGS"] = flags.strip()
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    emitters = os.environ.get("JAXVRP_TEST_XLA_FUSION_EMITTERS", "false")
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_cpu_use_fusion_emitters={emitters}"
-    os.environ["XLA_FLAGS"] = flags.strip()
+# The suite's programs are tiny and compiled once each, so compiling is most of its time.
+# XLA's CPU backend compiles them faster at optimisation level 0 (a third off
+# tests/test_policy.py on a 2-core host) and with its fusion emitters off (the older loop
+# emitters: two to three times faster again, a training chunk at N = 6 from 16 s to 8 s,
+# and it runs no slower). The rules tested hold with any setting; the benchmarks keep
+# XLA's defaults. Each is set unless XLA_FLAGS already has it; the environment variables
+# choose other values (JAXVRP_TEST_XLA_OPT=2 JAXVRP_TEST_XLA_FUSION_EMITTERS=true: as the
+# benchmarks compile).
+for flag, variable, value in [
+    ("xla_backend_optimization_level", "JAXVRP_TEST_XLA_OPT", "0"),
+    ("xla_cpu_use_fusion_emitters", "JAXVRP_TEST_XLA_FUSION_EMITTERS", "false"),
+]:
+    if flag not in os.environ.get("XLA_FLAGS", ""):
+        flags = f"{os.environ.get('XLA_FLAGS', '')} --{flag}={os.environ.get(variable, value)}"
+        os.environ["XLA_FLAGS"] = flags.strip()
 
-import jax
+import jax  # noqa: E402
 
 # Two host CPU devices in every worker (data-parallel tests, `test_parallel.py`): jax's
 # CPU platform is split before any test starts it; single-device code runs on the
