@@ -547,6 +547,25 @@ def test_cached_and_episode_paths_equal_apply(model_params):
         np.testing.assert_allclose(vc, va, rtol=1e-5, atol=1e-5)
 
 
+def test_cached_slot_path_above_the_unroll_bound_equals_apply(shared_model, monkeypatch):
+    """A PO decision reads its K2 gathered cache rows with unrolled multiply-adds up to
+    `UNROLL_CANDIDATES` slots and with a matrix product above: both equal `apply`."""
+    from jaxvrp.policy import networks
+
+    model, params = shared_model
+    if model.model_config.variant != "fast":
+        pytest.skip("only `fast` caches rows")
+    env = VRPTW(ENV)
+    state, ts = mid_episode(env, 29)
+    expected = model.apply(params, ts.observation)
+    cache = model.init_cache(params, state.instance)
+    for bound in (networks.UNROLL_CANDIDATES, 2):  # K2 = 6 slots: below, then above
+        monkeypatch.setattr(networks, "UNROLL_CANDIDATES", bound)
+        chex.assert_trees_all_close(
+            model.apply_cached(params, cache, ts.observation), expected, rtol=1e-5, atol=1e-5
+        )
+
+
 def test_episode_and_batch_paths_equal_apply_and_skip_ended_chunks(shared_model):
     model, params = shared_model
     env = VRPTW(ENV)

@@ -21,6 +21,7 @@ exactly 0 and nothing it holds can reach the output.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -104,6 +105,31 @@ def head_read(w: jax.Array, values: jax.Array, matmul: bool, dtype=None) -> jax.
     if matmul:
         return jnp.swapaxes(einsum("htc,hdc->htd", jnp.swapaxes(w, 0, 1), values, dtype), 0, 1)
     return einsum("thc,hdc->thd", w, values, dtype)
+
+
+def row_scores(keys: jax.Array, q: jax.Array) -> jax.Array:
+    """[T, H, C]: `head_scores` for keys one row per candidate, [C, H, dh] (the layout
+    of gathered cache rows): a multiply and a reduction over dh, with no transpose of
+    the keys."""
+    out = keys[None, :, :, 0] * q[:, None, :, 0]  # dh fused multiply-adds, [T, C, H]
+    for j in range(1, keys.shape[2]):
+        out = out + keys[None, :, :, j] * q[:, None, :, j]
+    return jnp.swapaxes(out, 1, 2)
+
+
+UNROLL_CANDIDATES = 64  # `row_read` unrolls up to this many candidates
+
+
+def row_read(w: jax.Array, values: jax.Array) -> jax.Array:
+    """[T, H, dh]: `head_read` for values one row per candidate, [C, H, dh]: C fused
+    multiply-adds (5x faster than the batched matrix product, and than a reduction,
+    on XLA:CPU at C = 20 under vmap), a matrix product above `UNROLL_CANDIDATES`."""
+    if values.shape[0] > UNROLL_CANDIDATES:
+        return jnp.einsum("thc,chd->thd", w, values)
+    out = w[:, :, 0, None] * values[None, 0]
+    for c in range(1, values.shape[0]):
+        out = out + w[:, :, c, None] * values[None, c]
+    return out
 
 
 class FeedForward(nn.Module):
@@ -247,19 +273,29 @@ class FastTrunk(nn.Module):
         keys) of each customer, from its static features [C, 6] alone. Separate arrays
         with the candidates on the minor axis: the layout XLA:CPU reads fastest at each
         decision (slicing one stacked array would copy it under vmap)."""
-        cfg = self.config
-        c = static_in.shape[0]
-        h = cfg.num_heads
+        return self.tables(self.encode_rows(static_in))
+
+    def encode_rows(self, static_in: jax.Array) -> tuple[jax.Array, ...]:
+        """2L (+1) arrays [C, D]: the same keys and values as `encode`, one row per
+        customer (each head's D/H columns together): the layout in which a decision
+        gathers its K2 observed customers, one contiguous row each (gathering columns
+        of the `encode` layout cost O(C) per decision). Separate arrays: slices of one
+        gathered [K2, (2L (+1)) D] array were copied before use."""
         e = self.static_embed(static_in)
         for norm, ff in zip(self.static_norm, self.static_ff, strict=True):
             e = e + ff(norm(e))
         e = self.static_out_norm(e)
-        shape = (c, h, cfg.embed_dim // h)
-        return tuple(jnp.transpose(p(e).reshape(shape), (1, 2, 0)) for p in self.static_proj)
+        return tuple(p(e) for p in self.static_proj)
 
-    def decode(self, table, dyn_in, cust_mask, self_in, depot_in, veh_in, veh_mask):
+    def tables(self, rows: tuple[jax.Array, ...]) -> tuple[jax.Array, ...]:
+        """`encode`'s arrays [H, D/H, C] from `encode_rows`' rows [C, D]."""
+        h = self.config.num_heads
+        return tuple(jnp.transpose(r.reshape(r.shape[0], h, -1), (1, 2, 0)) for r in rows)
+
+    def decode(self, table, dyn_in, cust_mask, self_in, depot_in, veh_in, veh_mask, rows=False):
         """Cross-attention rounds of T decisions over the candidates of `table`
-        (2L (+1) x [H, D/H, C], shared by the T decisions) with dynamic features
+        (2L (+1) x [H, D/H, C], shared by the T decisions; with `rows`, the same numbers
+        as `encode_rows` gives them, 2L (+1) x [C, D]) with dynamic features
         `dyn_in` [T, 7, C] (feature-major) and validity `cust_mask` [T, C]; the depot
         (`depot_in` [T, 3]) and the observed vehicles (`veh_in` [T, K1, 5], `veh_mask`
         [T, K1]) are attended to as well. `self_in` [T, 6].
@@ -275,26 +311,33 @@ class FastTrunk(nn.Module):
         depot_mask = jnp.ones((veh_mask.shape[0], 1), bool)  # not veh_mask[:, :1]: K1 may be 0
         other_mask = jnp.concatenate([depot_mask, veh_mask], axis=1)
         scale = 1 / math.sqrt(dh)
+        if rows:  # 2L (+1) x [C, D] -> [C, H, dh]
+            table = [t.reshape(t.shape[0], h, dh) for t in table]
+            scores, read = row_scores, row_read
+        else:
+            scores = functools.partial(head_scores, matmul=self.matmul, dtype=self.dtype)
+            read = functools.partial(head_read, matmul=self.matmul, dtype=self.dtype)
         ctx = self.context_embed(self_in)  # [T, D]
         for i in range(cfg.decoder_layers):
             q = self.query_proj[i](self.query_norm[i](ctx))  # [T, D]
             dyn_kv, other_kv = self.dynamic_kv[i], self.other_kv[i]
-            cust = head_scores(table[2 * i], q.reshape(-1, h, dh), self.matmul, self.dtype)
+            cust = scores(table[2 * i], q.reshape(-1, h, dh))
             cust = cust + dyn_kv.scores(dyn, q)  # [T, H, C]
             rest = other_kv.scores(other, q)  # [T, H, 1+K1]
             w_cust, w_rest = two_part_softmax(
                 cust * scale, cust_mask[:, None], rest * scale, other_mask[:, None]
             )
-            read = head_read(w_cust, table[2 * i + 1], self.matmul, self.dtype).reshape(-1, d)
-            read = read + dyn_kv.read(dyn, w_cust) + other_kv.read(other, w_rest)
-            ctx = ctx + self.attn_out[i](read)
+            out = read(w_cust, table[2 * i + 1]).reshape(-1, d)
+            out = out + dyn_kv.read(dyn, w_cust) + other_kv.read(other, w_rest)
+            ctx = ctx + self.attn_out[i](out)
         ctx = ctx + self.ff(self.ff_norm(ctx))
         ctx = self.out_norm(ctx)
         if not self.with_pointer:
             return None, None, ctx
         q = self.pointer_query(ctx)  # [T, D], one head
-        ptr_keys = table[2 * cfg.decoder_layers].reshape(1, d, -1)  # [1, D, C]
-        cust = head_scores(ptr_keys, q[:, None], self.matmul, self.dtype)[:, 0]
+        ptr_keys = table[2 * cfg.decoder_layers]  # one head of width D
+        ptr_keys = ptr_keys.reshape(-1, 1, d) if rows else ptr_keys.reshape(1, d, -1)
+        cust = scores(ptr_keys, q[:, None])[:, 0]
         cust = cust + self.pointer_dynamic.scores(dyn, q)[:, 0]  # [T, C]
         depot = self.pointer_other.scores(other[..., :1], q)[:, 0, 0]  # [T]
         return cust / math.sqrt(d), depot / math.sqrt(d), ctx
@@ -404,6 +447,10 @@ class EpisodeCache:
     # 2L+1 x [H, D/H, N] float32, L = decoder_layers: keys, values, pointer keys
     actor: tuple[jax.Array, ...]
     critic: tuple[jax.Array, ...] | None  # 2L x [H, D/H, N] (share_value=False), else None
+    # The same numbers one row per customer, for the decisions over K2 < N slots
+    # (`FastTrunk.encode_rows`); a jitted rollout drops the layout it never reads.
+    actor_rows: tuple[jax.Array, ...]  # 2L+1 x [N, D] float32
+    critic_rows: tuple[jax.Array, ...] | None  # 2L x [N, D] (share_value=False), else None
     customer_xy: jax.Array  # [N, 2] float32, km
     ready: jax.Array  # [N] float32, minutes
     due: jax.Array  # [N] float32, minutes
@@ -459,9 +506,13 @@ class PolicyNetwork(nn.Module):
         if self.config.variant == "transformer":
             return None
         static = feats.static_from_instance(instance, self.scales)
+        actor = self.actor.encode_rows(static)
+        critic = None if self.critic is None else self.critic.encode_rows(static)
         return EpisodeCache(
-            actor=self.actor.encode(static),
-            critic=None if self.critic is None else self.critic.encode(static),
+            actor=self.actor.tables(actor),
+            critic=None if critic is None else self.critic.tables(critic),
+            actor_rows=actor,
+            critic_rows=critic,
             customer_xy=instance.customer_xy,
             ready=instance.ready,
             due=instance.due,
@@ -484,20 +535,20 @@ class PolicyNetwork(nn.Module):
 
     def _decode_slots(self, cache: EpisodeCache, obs: Observation) -> tuple[jax.Array, jax.Array]:
         """`decode_many` of ONE observation [1, ...] over its K2 slots: the cache's
-        columns of the observed customers (zeros in empty slots), the dynamic part read
+        rows of the observed customers (zeros in empty slots), the dynamic part read
         from the slots (as `__call__` does)."""
         ids = jnp.clip(obs.customer_nodes[0] - 1, 0, self.num_customers - 1)  # [K2]
         filled = obs.customer_mask[0]
 
-        def gather(tables):
-            if tables is None:
+        def gather(rows):
+            if rows is None:
                 return None
-            return tuple(jnp.where(filled, jnp.take(t, ids, axis=2), 0.0) for t in tables)
+            return tuple(jnp.where(filled[:, None], jnp.take(r, ids, axis=0), 0.0) for r in rows)
 
-        tables = {"actor": gather(cache.actor), "critic": gather(cache.critic)}
+        tables = {"actor": gather(cache.actor_rows), "critic": gather(cache.critic_rows)}
         dyn = jax.vmap(feats.dynamic_from_observation, in_axes=(0, None))(obs, self.scales)
         inputs = (dyn, obs.customer_mask, *jax.vmap(self._shared_inputs)(obs))
-        return self._fast(tables, inputs, obs, None)
+        return self._fast(tables, inputs, obs, None, rows=True)
 
     def decode_many(
         self, cache: EpisodeCache | None, obs: Observation
@@ -552,13 +603,13 @@ class PolicyNetwork(nn.Module):
         vehicles = feats.vehicle_inputs(obs, s)
         return feats.self_inputs(obs, s), feats.depot_inputs(obs, s), vehicles, obs.vehicle_mask
 
-    def _fast(self, tables, inputs, obs, slot_nodes):
+    def _fast(self, tables, inputs, obs, slot_nodes, rows=False):
         """T decisions: `inputs` as from `_node_inputs` (or in slot order), obs [T, ...],
         slot_nodes [T, K2] (the node behind each slot, when the candidates are in node
-        order) or None."""
-        cust, depot, ctx = self.actor.decode(tables["actor"], *inputs)
+        order) or None; `rows`: the tables are cache rows (`FastTrunk.decode`)."""
+        cust, depot, ctx = self.actor.decode(tables["actor"], *inputs, rows=rows)
         if self.critic is not None:
-            _, _, ctx = self.critic.decode(tables["critic"], *inputs)
+            _, _, ctx = self.critic.decode(tables["critic"], *inputs, rows=rows)
         return self._logits(cust, depot, obs, slot_nodes), jax.vmap(self.value_head)(ctx)
 
     def _logits(self, cust, depot, obs, slot_nodes):
