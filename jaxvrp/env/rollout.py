@@ -79,8 +79,12 @@ def rollout(
     instance_keys = jax.random.split(key, batch)
 
     def decide(key, state, timestep, carry):
-        node, info, carry = policy(key, state, timestep, carry)
-        next_state, next_timestep = env.step(state, node)
+        # Named scopes: the compiled program's op names say which part a kernel is of
+        # (benchmarks/decision_path.py --profile).
+        with jax.named_scope("policy"):
+            node, info, carry = policy(key, state, timestep, carry)
+        with jax.named_scope("env_step"):
+            next_state, next_timestep = env.step(state, node)
         live = ~state.done
         # After its end an episode records zeros, as in the batch-level idle step below:
         # the policy's outputs there are for a state nobody acts in.

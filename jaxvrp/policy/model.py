@@ -274,9 +274,12 @@ class ModelPolicy:
         return VRPTW(self.model.env_config).observe_full(state)
 
     def __call__(self, key: jax.Array, state: State, timestep: TimeStep, carry: Any):
-        obs = self.observation(state, timestep)
-        logits, value = self.model.apply_cached(self.params, carry, obs)
-        slot = greedy_slot(logits) if self.greedy else sample_slot(key, logits)
+        with jax.named_scope("observation"):
+            obs = self.observation(state, timestep)
+        with jax.named_scope("forward"):
+            logits, value = self.model.apply_cached(self.params, carry, obs)
+        with jax.named_scope("sample"):
+            slot = greedy_slot(logits) if self.greedy else sample_slot(key, logits)
         info = {
             "log_prob": jax.nn.log_softmax(logits)[slot],
             "slot": slot,
