@@ -29,7 +29,9 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from common import RESULTS, machine_info, markdown_table  # noqa: E402
 
-TRAINED = str(HERE.parent / "jaxvrp" / "policies" / "cpu-expert")
+# Trained parameters of the cpu preset's model (width 64) for the reduced run's training
+# part (episode lengths of a trained policy); the model does not depend on N or M.
+TRAINED = str(HERE.parent / "jaxvrp" / "policies" / "cpu-expert-m5")
 
 
 def parts(reduced: bool, out: Path) -> list[tuple[str, list[str], float]]:

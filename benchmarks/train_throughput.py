@@ -153,8 +153,16 @@ def worker(args) -> dict:
 
     trained = None
     if args.trained:
-        from jaxvrp import load_policy
+        from jaxvrp import TrainConfig, load_policy
+        from jaxvrp.train.checkpoint import read_config, run_path
 
+        cpu_model = TrainConfig.preset("cpu").model.resolved()
+        run_model = read_config(run_path(args.trained)).model.resolved()
+        if run_model != cpu_model:
+            raise SystemExit(
+                f"--trained {args.trained}: its model ({run_model}) is not the cpu preset's "
+                f"({cpu_model}); pass a run of the cpu preset"
+            )
         trained = load_policy(args.trained)[1]
         _log(f"trained cpu-model parameters from {args.trained}")
     peak_first = matmul_peak()

@@ -21,7 +21,7 @@ if [ -z "${VENV:-}" ]; then
   "${PYTHON:-python3}" -m venv "$VENV"
   "$VENV/bin/python" -m pip install -q jax flax optax chex orbax-checkpoint numpy tqdm matplotlib
 fi
-if "$VENV/bin/python" -c "import jaxvrp" 2>/dev/null; then
+if (cd / && "$VENV/bin/python" -c "import jaxvrp") 2>/dev/null; then
   echo "check_gpu_offline: jaxvrp is installed in $VENV; use a venv without it" >&2
   exit 1
 fi
