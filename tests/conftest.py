@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 
 # The suite runs in two pytest-xdist workers (pyproject addopts): on a GPU, two processes
 # that each preallocate most of its memory would not fit.
@@ -14,14 +16,34 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # and it runs no slower). The rules tested hold with any setting; the benchmarks keep
 # XLA's defaults. Each is set unless XLA_FLAGS already has it; the environment variables
 # choose other values (JAXVRP_TEST_XLA_OPT=2 JAXVRP_TEST_XLA_FUSION_EMITTERS=true: as the
-# benchmarks compile).
-for flag, variable, value in [
-    ("xla_backend_optimization_level", "JAXVRP_TEST_XLA_OPT", "0"),
-    ("xla_cpu_use_fusion_emitters", "JAXVRP_TEST_XLA_FUSION_EMITTERS", "false"),
+# benchmarks compile). XLA stops the process on a flag it does not know, and the fusion
+# emitters' switch is gone from jax 0.11's XLA: it is set only where a short probe
+# process accepts it (the result passes to the xdist workers in the environment).
+
+
+def _xla_accepts(flag: str) -> bool:
+    probe = "import jax.numpy as jnp; jnp.zeros(1).block_until_ready()"
+    env = {**os.environ, "XLA_FLAGS": flag, "JAX_PLATFORMS": "cpu"}
+    return (
+        subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True).returncode == 0
+    )
+
+
+for flag, variable, value, probe in [
+    ("xla_backend_optimization_level", "JAXVRP_TEST_XLA_OPT", "0", False),
+    ("xla_cpu_use_fusion_emitters", "JAXVRP_TEST_XLA_FUSION_EMITTERS", "false", True),
 ]:
-    if flag not in os.environ.get("XLA_FLAGS", ""):
-        flags = f"{os.environ.get('XLA_FLAGS', '')} --{flag}={os.environ.get(variable, value)}"
-        os.environ["XLA_FLAGS"] = flags.strip()
+    setting = f"--{flag}={os.environ.get(variable, value)}"
+    if flag in os.environ.get("XLA_FLAGS", "") or flag in os.environ.get(
+        "JAXVRP_TEST_XLA_UNKNOWN", ""
+    ):
+        continue
+    if probe and not _xla_accepts(setting):
+        os.environ["JAXVRP_TEST_XLA_UNKNOWN"] = (
+            f"{os.environ.get('JAXVRP_TEST_XLA_UNKNOWN', '')} {flag}"
+        )
+        continue
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {setting}".strip()
 
 import jax  # noqa: E402
 
