@@ -109,8 +109,8 @@ def head_read(w: jax.Array, values: jax.Array, matmul: bool, dtype=None) -> jax.
 
 def row_scores(keys: jax.Array, q: jax.Array) -> jax.Array:
     """[T, H, C]: `head_scores` for keys one row per candidate, [C, H, dh] (the layout
-    of gathered cache rows): a multiply and a reduction over dh, with no transpose of
-    the keys."""
+    of gathered cache rows): dh fused multiply-adds, with no transpose of the keys (a
+    `jnp.sum` over dh is 14x slower on XLA:CPU under vmap)."""
     out = keys[None, :, :, 0] * q[:, None, :, 0]  # dh fused multiply-adds, [T, C, H]
     for j in range(1, keys.shape[2]):
         out = out + keys[None, :, :, j] * q[:, None, :, j]
@@ -122,8 +122,9 @@ UNROLL_CANDIDATES = 64  # `row_read` unrolls up to this many candidates
 
 def row_read(w: jax.Array, values: jax.Array) -> jax.Array:
     """[T, H, dh]: `head_read` for values one row per candidate, [C, H, dh]: C fused
-    multiply-adds (5x faster than the batched matrix product, and than a reduction,
-    on XLA:CPU at C = 20 under vmap), a matrix product above `UNROLL_CANDIDATES`."""
+    multiply-adds (on XLA:CPU at C = 20 under vmap 5x faster than the batched matrix
+    product and 60x than a `jnp.sum` over C), a matrix product above
+    `UNROLL_CANDIDATES`."""
     if values.shape[0] > UNROLL_CANDIDATES:
         return jnp.einsum("thc,chd->thd", w, values)
     out = w[:, :, 0, None] * values[None, 0]
