@@ -33,17 +33,15 @@ for flag, variable, value, probe in [
     ("xla_backend_optimization_level", "JAXVRP_TEST_XLA_OPT", "0", False),
     ("xla_cpu_use_fusion_emitters", "JAXVRP_TEST_XLA_FUSION_EMITTERS", "false", True),
 ]:
+    flags = os.environ.get("XLA_FLAGS", "")
+    unknown = os.environ.get("JAXVRP_TEST_XLA_UNKNOWN", "")  # probed and refused already
+    if flag in flags or flag in unknown:
+        continue
     setting = f"--{flag}={os.environ.get(variable, value)}"
-    if flag in os.environ.get("XLA_FLAGS", "") or flag in os.environ.get(
-        "JAXVRP_TEST_XLA_UNKNOWN", ""
-    ):
-        continue
     if probe and not _xla_accepts(setting):
-        os.environ["JAXVRP_TEST_XLA_UNKNOWN"] = (
-            f"{os.environ.get('JAXVRP_TEST_XLA_UNKNOWN', '')} {flag}"
-        )
-        continue
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {setting}".strip()
+        os.environ["JAXVRP_TEST_XLA_UNKNOWN"] = f"{unknown} {flag}"
+    else:
+        os.environ["XLA_FLAGS"] = f"{flags} {setting}".strip()
 
 import jax  # noqa: E402
 
