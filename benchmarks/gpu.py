@@ -5,7 +5,7 @@ expert (every view, N = 50 and 100, 1,000 instances; no heuristics), one after t
 other, each in its own process group under its own time limit (one that fails or runs
 out of time is recorded, its processes killed, and the next one runs). Results: each
 benchmark's JSON and table under `--out`, plus `summary.json` and `summary.md` (the
-headline figures, the card, the wall time of each part). The limits add up to 7.5
+headline figures, the card, the wall time of each part). The limits add up to 9.5
 minutes on one GPU; `--reduced` runs the same parts at small sizes (a CPU check of the
 script in a few minutes).
 
@@ -53,6 +53,8 @@ def parts(reduced: bool, out: Path) -> list[tuple[str, list[str], float]]:
             ("k_sweep", [py, f"{HERE}/k_sweep.py", "--run", "cpu-macopo-k2", "--expert",
                          "cpu-expert", "--instances", "64", "--sizes", "50",
                          "--hindsight-time", "0", "--no-baselines", *o], 240),
+            ("roofline", [py, f"{HERE}/roofline.py", "--models", "small", "--stages", "macopo",
+                          "--batch", "128", "--repeats", "1", *o], 300),
         ]  # fmt: skip
     return [
         ("env", [py, f"{HERE}/env_throughput.py", "--setups", "2-threads", "--repeats", "5",
@@ -67,6 +69,8 @@ def parts(reduced: bool, out: Path) -> list[tuple[str, list[str], float]]:
         ("k_sweep", [py, f"{HERE}/k_sweep.py", "--run", "cpu-macopo-k2", "--expert",
                      "cpu-expert", "--instances", "1000", "--sizes", "50", "100",
                      "--hindsight-time", "0", "--no-baselines", *o], 100),
+        ("roofline", [py, f"{HERE}/roofline.py", "--models", "cpu", "default", "--stages",
+                      "macopo", "--repeats", "3", *o], 120),
     ]  # fmt: skip
 
 
@@ -142,6 +146,12 @@ def headlines(out: Path, fresh: set[str]) -> list[list]:
         rows.append(["k_sweep", f"whole sweep, sizes {ks['sizes']}, {ks['instances']} "
                      "instances, s", ks["sweep_s"]])  # fmt: skip
         rows.append(["k_sweep", "policy + expert (compile + run), s", ks["policy_and_expert_s"]])
+    roof = _load(out, "roofline") if "roofline" in fresh else None
+    for r in (roof or {}).get("iterations", []):
+        label = f"{r['model']} {r['stage']} iteration, batch {r['batch']}"
+        rows.append(["roofline", f"{label}: measured ms", r["update_ms"]])
+        rows.append(["roofline", f"{label}: ideal ms from FLOPs and bytes", r["ideal_ms"]])
+        rows.append(["roofline", f"{label}: rollout share", r["rollout_share"]])
     return rows
 
 

@@ -79,22 +79,28 @@ def _applies(variant: str, width: str) -> bool:
     return width != "3-rounds" or variant == "fast"
 
 
-def _cost_flops(compiled) -> float | None:
-    """XLA's FLOP count of a compiled program. Only meaningful without loops: a scan or
-    lax.map body is counted once, and so are identical branches of several conds."""
+def _cost(compiled) -> dict:
+    """XLA's FLOP and byte counts of a compiled program and its kernels (top-level
+    operations, `jaxvrp.policy.cost.entry_kernels`). FLOPs and bytes are only meaningful
+    without loops: a scan or lax.map body is counted once, and so are identical branches
+    of several conds."""
+    from jaxvrp.policy.cost import entry_kernels
+
     analysis = compiled.cost_analysis()
     if isinstance(analysis, (list, tuple)):
         analysis = analysis[0] if analysis else None
-    if not analysis or "flops" not in analysis:
-        return None
-    return float(analysis["flops"])
+    analysis = analysis or {}
+    kernels, _ = entry_kernels(compiled.as_text())
+    return {"flops": analysis.get("flops"), "bytes": analysis.get("bytes accessed"),
+            "kernels": kernels}  # fmt: skip
 
 
 def bench(fn, *args, repeats: int, budget_s: float) -> dict:
     """Compiles the jitted `fn` for `args` ahead of time (the compile time), runs it once
     to warm up (a compiled program's first run is up to ~5x slower on this host: buffer
     allocation), then times 1 to `repeats` steady calls, as many as fit in `budget_s`
-    (best of a `timed` block). Returns compile_s, first_run_s, best_s, flops (XLA), out."""
+    (best of a `timed` block). Returns compile_s, first_run_s, best_s, out and `_cost`'s
+    flops, bytes and kernels."""
     import jax
 
     t0 = time.perf_counter()
@@ -107,7 +113,7 @@ def bench(fn, *args, repeats: int, budget_s: float) -> dict:
         "compile_s": compile_s,
         "first_run_s": warm,
         "best_s": min(steady, best),
-        "flops": _cost_flops(compiled),
+        **_cost(compiled),
         "out": out,
     }
 
@@ -185,7 +191,8 @@ def forward_rows(variant, width, state, observations, batch, sub, repeats, budge
         r = bench(fn, params, *args, repeats=repeats, budget_s=budget)
         # XLA's count of the whole batched program, per decision: a check of the per-
         # decision count (not for lax.map, whose loop body XLA counts once).
-        xla = None if r["flops"] is None or "lax.map" in mode else r["flops"] / batch / 1e6
+        loop = "lax.map" in mode
+        xla = None if r["flops"] is None or loop else r["flops"] / batch / 1e6
         rate = batch / r["best_s"]
         gflops = flop * rate / 1e9
         rows.append(
@@ -201,6 +208,9 @@ def forward_rows(variant, width, state, observations, batch, sub, repeats, budge
                 "compile_s": r["compile_s"],
                 "first_run_s": r["first_run_s"],
                 "xla_mflop_per_decision_batched": xla,
+                # bytes the batched program's kernels read and write, per decision
+                "kb_per_decision": None if r["bytes"] is None or loop else r["bytes"] / batch / 1e3,
+                "kernels": r["kernels"],
             }
         )
         _log(f"{variant} {width} {view} {mode}: {rate:,.0f}/s, {gflops:.1f} GFLOP/s")
@@ -513,13 +523,16 @@ def render(results: dict, args) -> str:
         "params": "params",
         "mflop_per_decision": "MFLOP/decision",
         "episode_mflop": "episode MFLOP",
+        "kb_per_decision": "kB moved/decision",
+        "kernels": "kernels",
         "decisions_per_s": "decisions/s",
         "gflops": "GFLOP/s",
         "pct_peak": "% of peak",
         "compile_s": "compile s",
     }
     fwd_table = markdown_table(
-        list(fwd_cols.values()), [[r[k] for k in fwd_cols] for r in results["forward"]]
+        list(fwd_cols.values()),
+        [["-" if r[k] is None else r[k] for k in fwd_cols] for r in results["forward"]],
     )
     fwd_text = (
         f"### Forward, batch {args.batch}\n\n"
@@ -530,7 +543,10 @@ def render(results: dict, args) -> str:
         f"episode). `lax.map {args.sub_batch}`: the same vmapped call over sub-batches of "
         f"{args.sub_batch}. "
         "MFLOP/decision from `jaxvrp.policy.cost.policy_flops` (XLA cost analysis of one "
-        "decision); GFLOP/s = MFLOP/decision x decisions/s.\n\n"
+        "decision); GFLOP/s = MFLOP/decision x decisions/s. kB moved/decision: the bytes "
+        "the batched program's kernels read and write (XLA's count; a fused kernel's inputs "
+        "and outputs), per decision; kernels: its top-level operations (on a GPU, one launch "
+        "each; `benchmarks/roofline.py` has them per training iteration).\n\n"
         f"{fwd_table}\n\n" + "\n".join(_best_lines(results["forward"]))
     )
     top = max(results["forward"], key=lambda r: r["pct_peak"])

@@ -25,7 +25,7 @@ from jaxvrp import (
     make_sampling_policy,
     rollout,
 )
-from jaxvrp.policy.cost import policy_flops, xla_flops
+from jaxvrp.policy.cost import ProgramCost, entry_kernels, policy_flops, program_cost, xla_flops
 from jaxvrp.policy.model import ModelPolicy, sample_slot, slot_nodes
 
 ENV = EnvConfig(num_customers=12, num_vehicles=4, max_k1=2, max_k2=6, dynamic_ratio=0.5)
@@ -745,3 +745,22 @@ def test_flops_are_counted_and_fast_is_cheaper_per_decision():
     assert tf.init_cache(tf.init(jax.random.key(35)), state.instance) is None
     tf_fo = xla_flops(tf.apply, tf.init(jax.random.key(35)), env.observe_full(state))
     assert out["decision_fo"] < tf_fo / 3
+
+
+def test_program_cost_counts_bytes_kernels_and_loops():
+    a, b = jnp.ones((8, 16)), jnp.ones((16, 4))
+    cost = program_cost(lambda x, y: x @ y, a, b)
+    # one matrix product: its two operands and its output, float32
+    assert cost.bytes == pytest.approx(4 * (8 * 16 + 16 * 4 + 8 * 4), rel=0.01)
+    assert (cost.kernels, cost.loops) == (1, 0)
+    looped = program_cost(lambda x: jax.lax.fori_loop(0, 3, lambda i, y: jnp.tanh(y) * 2, x), a)
+    assert looped.loops == 1 and looped.kernels >= 1
+    text = """HloModule m\n\nENTRY %main (p: f32[2]) -> f32[2] {\n  %p = f32[2]{0} parameter(0)
+  %c = f32[] constant(1)\n  %f = f32[2]{0} fusion(%p, %c), kind=kLoop, calls=%g
+  %t = (f32[2]{0}, s32[]) tuple(%f, %c)\n  %w = (f32[2]{0}, s32[]) while(%t), body=%b
+  ROOT %d = f32[2]{0} get-tuple-element(%w), index=0\n}\n"""
+    assert entry_kernels(text) == (2, 1)  # the fusion and the loop
+    ideal = ProgramCost(flops=2e9, bytes=1e9, kernels=1, loops=0)
+    assert ideal.roofline_s(1e12, 1e12) == pytest.approx(2e-3)  # arithmetic-bound
+    assert ideal.roofline_s(1e13, 1e11) == pytest.approx(1e-2)  # memory-bound
+    assert ideal.scaled(3).flops == 6e9 and ideal.scaled(3).kernels == 1
