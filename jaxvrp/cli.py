@@ -572,6 +572,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"jaxvrp {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except FloatingPointError as e:  # a training run that diverged (Trainer.run)
+        print(f"jaxvrp {args.command}: stopped: {e}", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":

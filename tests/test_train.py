@@ -372,6 +372,126 @@ def test_run_directory_of_another_run_and_corrupt_checkpoints_are_refused(expert
         load_policy(tmp_path / "nowhere")
 
 
+def _rows(run_dir):
+    """The metric rows without their wall-clock rate."""
+    rows = read_metrics(run_dir)
+    return [{k: v for k, v in r.items() if k != "chunk_instances_per_s"} for r in rows]
+
+
+def _damage(run_dir, iteration, how):
+    """Truncates or deletes the largest array file of checkpoint `iteration`."""
+    files = [f for f in (run_dir / ckpt.CHECKPOINTS / str(iteration)).rglob("*")
+             if f.is_file() and f.parent.name == "d"]  # fmt: skip
+    target = max(files, key=lambda f: f.stat().st_size)
+    if how == "truncate":
+        target.write_bytes(target.read_bytes()[: target.stat().st_size // 2])
+    else:
+        target.unlink()
+
+
+# orbax leaves the reads of a damaged store's other arrays unawaited: noise, not failures
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_damaged_latest_checkpoint_resumes_from_the_newest_good_one(expert_run, tmp_path, capfd):
+    ref_dir, config, _, final = expert_run
+    run = tmp_path / "damaged"
+    shutil.copytree(ref_dir, run)
+    assert ckpt.complete_iterations(run) == [40, 30]
+    _damage(run, 40, "truncate")
+    with pytest.raises(ValueError, match=r"checkpoint 40 .* is corrupt"):
+        load_policy(run)  # evaluation never falls back to an older checkpoint
+    state = make_train(config).run(run, resume=True, progress=False)
+    err = capfd.readouterr().err
+    assert "checkpoint(s) 40 could not be read" in err and "resuming from checkpoint 30" in err
+    assert (run / ckpt.DAMAGED / "40").is_dir()  # set aside, not deleted
+    # iterations 31-40 ran again, to the same parameters and metric rows
+    chex.assert_trees_all_equal(state.params, final.params)
+    assert _rows(run) == _rows(ref_dir)
+    assert ckpt.complete_iterations(run) == [40, 30]
+    # Every checkpoint damaged: the resume stops and names each; nothing is moved.
+    _damage(run, 40, "delete")
+    _damage(run, 30, "truncate")
+    with pytest.raises(ValueError, match=r"no checkpoint can be restored: .*40.*30"):
+        make_train(config).run(run, resume=True, progress=False)
+    assert ckpt.complete_iterations(run) == [40, 30]
+    # Shapes that disagree with config.json (the model's width edited by hand).
+    other = tmp_path / "reshaped"
+    shutil.copytree(ref_dir, other)
+    wide_model = ModelConfig.small(variant="fast", embed_dim=64)
+    wide = TrainConfig(**{**config.__dict__, "model": wide_model})
+    (other / ckpt.CONFIG_FILE).write_text(wide.to_json())
+    with pytest.raises(ValueError, match=r"incompatible with config\.json"):
+        load_policy(other)
+    with pytest.raises(ValueError, match="no checkpoint can be restored"):
+        make_train(wide).run(other, resume=True, progress=False)
+
+
+def test_a_stage2_resume_without_its_run_json_or_beside_another_process_stops(
+    expert_run, macopo_run, tmp_path
+):
+    expert_dir = expert_run[0]
+    out, config = macopo_run
+    run = tmp_path / "macopo"
+    shutil.copytree(out, run)
+    before = (run / ckpt.METRICS_FILE).read_bytes()
+    # Another process holding the run's lock (as a training process does, `RunLock`).
+    hold = (
+        "import fcntl, sys, time; f = open(sys.argv[1], 'a+'); fcntl.flock(f, fcntl.LOCK_EX); "
+        "f.truncate(0); f.write('pid 1 on elsewhere'); f.flush(); print('held', flush=True); "
+        "time.sleep(120)"
+    )
+    holder = subprocess.Popen(
+        [sys.executable, "-c", hold, str(run / ckpt.LOCK_FILE)], stdout=subprocess.PIPE
+    )
+    try:
+        assert holder.stdout.readline().strip() == b"held"
+        with pytest.raises(ValueError, match=r"another process is training .*pid 1 on elsewhere"):
+            make_train(config, expert_dir).run(run, resume=True, progress=False)
+    finally:
+        holder.kill()
+        holder.wait()
+    (run / ckpt.RUN_FILE).write_text("{half")
+    with pytest.raises(ValueError, match=r"run\.json: missing or unreadable"):
+        make_train(config, expert_dir).run(run, resume=True, progress=False)
+    (run / ckpt.RUN_FILE).unlink()
+    with pytest.raises(ValueError, match=r"run\.json: missing or unreadable"):
+        make_train(config, expert_dir).run(run, resume=True, progress=False)
+    assert (run / ckpt.METRICS_FILE).read_bytes() == before
+
+
+def test_a_chunk_that_is_not_finite_stops_the_run_and_keeps_the_last_good_checkpoint(
+    expert_run, tmp_path
+):
+    from jaxvrp.train.run import _check_finite
+
+    ref_dir, config, _, final = expert_run
+    run = tmp_path / "poisoned"
+    shutil.copytree(ref_dir, run)
+    longer = TrainConfig(**{**config.__dict__, "iterations": 50})
+    trainer = make_train(longer)
+    real = trainer.chunk_fn()
+
+    def poisoned(state, expert, length):  # the chunk, then parameters blown up
+        state, metrics = real(state, expert, length)
+        return state.replace(params=jax.tree.map(lambda x: x * jnp.inf, state.params)), metrics
+
+    trainer.chunk_fn = lambda: jax.jit(poisoned, static_argnums=2)
+    with pytest.raises(FloatingPointError, match="iteration 50: the parameters are not finite"):
+        trainer.run(run, resume=True, progress=False)
+    assert ckpt.latest_iteration(run) == 40
+    assert read_metrics(run) == read_metrics(ref_dir)  # nothing of the chunk written
+    # A metric that is not finite is named with its iteration.
+    metrics = {"loss": np.array([1.0, 2.0, np.nan]), "grad_norm": np.ones(3)}
+    with pytest.raises(FloatingPointError, match=r"iteration 13: loss is nan .*iteration 40"):
+        _check_finite(run, metrics, final, 10)
+    metrics = {"loss": np.ones(2), "grad_norm": np.array([1.0, np.inf])}
+    with pytest.raises(FloatingPointError, match="iteration 12: grad_norm is inf"):
+        _check_finite(run, metrics, final, 10)
+    _check_finite(run, {"loss": np.ones(2), "grad_norm": np.ones(2)}, final, 10)  # finite
+    # the run resumes from its last good checkpoint
+    state = make_train(longer).run(run, resume=True, progress=False)
+    assert int(state.iteration) == 50 and ckpt.latest_iteration(run) == 50
+
+
 # ---------------------------------------------------------------- outputs
 
 

@@ -35,6 +35,8 @@ CONFIG_FILE = "config.json"
 RUN_FILE = "run.json"
 METRICS_FILE = "metrics.jsonl"
 CHECKPOINTS = "checkpoints"
+DAMAGED = "damaged-checkpoints"  # checkpoints a resume could not read, set aside
+LOCK_FILE = ".lock"  # held (flock) by the process training into the directory
 # Policies that ship with the package: run directories (config.json + the final
 # checkpoint) under jaxvrp/policies/, loaded by name.
 SHIPPED = Path(__file__).resolve().parent.parent / "policies"
@@ -173,6 +175,42 @@ def latest_iteration(run_dir: Path) -> int | None:
         return mngr.latest_step()
 
 
+def complete_iterations(run_dir: Path) -> list[int]:
+    """The iterations of every complete checkpoint, newest first."""
+    if not (run_dir / CHECKPOINTS).is_dir():
+        return []
+    with _manager(run_dir, read_only=True) as mngr:
+        return sorted(mngr.all_steps(), reverse=True)
+
+
+def restore_newest_readable(run_dir: Path, target: TrainState, at_most: int | None = None):
+    """(state, iteration, damaged) for a resume: the newest complete checkpoint (at or
+    before `at_most`) that restores, and the `ValueError`s of the newer ones that did
+    not (`restore_checkpoint`), newest first. (None, None, damaged) if none restores."""
+    damaged = []
+    for step in complete_iterations(run_dir):
+        if at_most is not None and step > at_most:
+            continue
+        try:
+            return restore_checkpoint(run_dir, target, step), step, damaged
+        except ValueError as e:
+            damaged.append(e)
+    return None, None, damaged
+
+
+def set_aside(run_dir: Path, iteration: int) -> Path:
+    """Moves checkpoint `iteration` out of `checkpoints/` into `damaged-checkpoints/`
+    (kept for inspection; a resumed run saves that iteration again). Returns where."""
+    dst = Path(run_dir) / DAMAGED / str(iteration)
+    n = 0
+    while dst.exists():  # damaged twice at the same iteration: keep both
+        n += 1
+        dst = Path(run_dir) / DAMAGED / f"{iteration}.{n}"
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(Path(run_dir) / CHECKPOINTS / str(iteration), dst)
+    return dst
+
+
 def restore_checkpoint(run_dir: Path, target: TrainState, iteration: int | None = None):
     """The `TrainState` of the latest complete checkpoint (or of `iteration`), restored
     into the structure of `target` (shapes and dtypes; e.g. `jax.eval_shape` of the
@@ -200,11 +238,54 @@ def restore_checkpoint(run_dir: Path, target: TrainState, iteration: int | None 
         with _manager(run_dir, read_only=True) as mngr:
             state = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
     except Exception as e:  # orbax / tensorstore raise many types for a damaged store
+        # their first sentence; what follows is a dump of the store's spec
+        why = str(e).split(" See full TensorStore details")[0].strip().splitlines()
+        why = why[0][:300] if why else ""
         raise ValueError(
-            f"{run_dir}: checkpoint {step} is corrupt or incompatible with config.json "
-            f"({type(e).__name__}: {str(e)[:300]})"
+            f"{run_dir}: checkpoint {step} ({run_dir / CHECKPOINTS / str(step)}) is corrupt "
+            f"or incompatible with config.json ({type(e).__name__}: {why})"
         ) from None
     return state
+
+
+class RunLock:
+    """An exclusive lock on a run directory (`flock` on its `LOCK_FILE`), held while a
+    process trains into it, so that a second process started on the same directory
+    stops with a message instead of interleaving its metrics and checkpoints. The
+    operating system releases it when the process ends, killed or not."""
+
+    def __init__(self, run_dir: Path):
+        self.path = Path(run_dir) / LOCK_FILE
+        self._file = None
+
+    def __enter__(self) -> RunLock:
+        try:
+            import fcntl
+        except ImportError:  # not a POSIX system: no lock
+            return self
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        f = open(self.path, "a+")
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "unknown"
+            f.close()
+            raise ValueError(
+                f"{self.path.parent}: another process is training into this directory "
+                f"({holder}); wait for it to end, or choose another --out"
+            ) from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"pid {os.getpid()} on {platform.node()}\n")
+        f.flush()
+        self._file = f
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._file is not None:
+            self._file.close()  # releases the lock
+            self._file = None
 
 
 def abstract_state(config: TrainConfig):

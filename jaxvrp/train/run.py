@@ -74,8 +74,19 @@ class Trainer:
         self, out_dir: str | os.PathLike, resume: bool = False, progress: bool = True
     ) -> TrainState:
         """Trains into `out_dir` (created), or continues the run there with `resume`.
-        Returns the final state."""
+        Returns the final state. The directory is locked while the run lasts (a second
+        process on it stops with `ValueError`); a chunk whose loss, gradient or
+        parameters are not finite stops the run with `FloatingPointError` before its
+        metrics or a checkpoint are written (`_check_finite`)."""
         out = Path(out_dir)
+        if not parallel.is_main_process():
+            return self._run(out, resume, progress)
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"{out}: not a directory (--out must name a run directory)")
+        with ckpt.RunLock(out):
+            return self._run(out, resume, progress)
+
+    def _run(self, out: Path, resume: bool, progress: bool) -> TrainState:
         main = parallel.is_main_process()
         state = self.stage.replicate(self._prepare(out, resume))
         expert = self.expert_params if self.config.stage == "macopo" else None
@@ -101,6 +112,7 @@ class Trainer:
                 state, metrics = compiled[length](state, expert)
                 metrics = jax.device_get(metrics)
                 seconds = time.perf_counter() - t0
+                _check_finite(out, metrics, state, int(state.iteration) - length)
                 rows = self._rows(metrics, int(state.iteration), length, seconds)
                 if main:
                     _append_metrics(out, rows, writer)
@@ -152,7 +164,7 @@ class Trainer:
                     f"{self.config.iterations} iterations asked for: pass --iterations >= {step}"
                 )
             if step is not None:
-                state = ckpt.restore_checkpoint(out, jax.eval_shape(self.init_state), step)
+                state, step = self._restore_for_resume(out)
             else:
                 state = self.init_state()
             rewrite = stored != self.config
@@ -160,6 +172,34 @@ class Trainer:
             return state
         self._write_once(lambda: self._start_files(out))
         return self.init_state()
+
+    def _restore_for_resume(self, out: Path) -> tuple[TrainState, int]:
+        """The newest checkpoint of `out` that restores, and its iteration. Newer ones
+        that do not (a truncated or deleted array file, shapes that disagree with
+        config.json) are moved to `damaged-checkpoints/` and named on stderr, and the
+        run goes on from the newest good one (its later metric rows are recomputed);
+        `ValueError` naming each if none restores."""
+        target = jax.eval_shape(self.init_state)
+        state, step, damaged = ckpt.restore_newest_readable(out, target)
+        if state is None:
+            raise ValueError(
+                f"{out}: no checkpoint can be restored: " + "; ".join(str(e) for e in damaged)
+            )
+        if damaged:
+            # every process read the same files; process 0 moves the damaged ones
+            bad = [s for s in ckpt.complete_iterations(out) if s > step]
+            moved = []
+            if parallel.is_main_process():
+                moved = [str(ckpt.set_aside(out, s)) for s in bad]
+            parallel.barrier("jaxvrp:damaged-checkpoints")
+            print(
+                f"jaxvrp: {out}: checkpoint(s) {', '.join(map(str, bad))} could not be read "
+                f"({damaged[0]}); resuming from checkpoint {step}; the damaged ones were "
+                f"moved to {', '.join(moved) or out / ckpt.DAMAGED}",
+                file=sys.stderr,
+                flush=True,
+            )
+        return state, step
 
     def _write_once(self, write) -> None:
         """`write()` on process 0; every process then stops if it failed (a process
@@ -186,14 +226,25 @@ class Trainer:
         _truncate_metrics(out, step)
 
     def _check_same_expert(self, out: Path) -> None:
-        """A resumed stage 2 must see the same expert checkpoint as before."""
+        """A resumed run with an expert (stage 2, or `init_from_expert`) must see the same
+        expert checkpoint as before, which its `run.json` names: a missing or unreadable
+        `run.json` is an error there (the check cannot be skipped)."""
+        if self.expert_dir is None:
+            return
+        path = out / ckpt.RUN_FILE
         try:
-            info = json.loads((out / ckpt.RUN_FILE).read_text())
-        except (OSError, json.JSONDecodeError):
-            info = {}
-        mine = None if self.expert_dir is None else str(self.expert_dir.resolve())
+            info = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(
+                f"{path}: missing or unreadable ({type(e).__name__}), so the expert this run "
+                "was trained against is unknown; restore the file (it names expert_dir and "
+                "expert_iteration) or start a new run"
+            ) from None
+        if not isinstance(info, dict) or "expert_dir" not in info:
+            raise ValueError(f"{path}: names no expert_dir; restore the file or start a new run")
+        mine = str(self.expert_dir.resolve())
         before = (info.get("expert_dir"), info.get("expert_iteration"))
-        if info and before != (mine, self.expert_iteration):
+        if before != (mine, self.expert_iteration):
             raise ValueError(
                 f"{out} was trained against expert {before[0]} (checkpoint {before[1]}); "
                 f"this run has {mine} (checkpoint {self.expert_iteration})"
@@ -271,6 +322,37 @@ def make_train(config: TrainConfig, expert_dir: str | os.PathLike | None = None)
 
 
 # ---------------------------------------------------------------- files and progress
+
+
+def _check_finite(out: Path, metrics: dict, state: TrainState, start: int) -> None:
+    """`FloatingPointError` naming the first iteration (after `start`) and metric of a
+    chunk where the loss, the gradient norm or any other metric is not finite, or where
+    the parameters after it are not. Called before the chunk's metrics and checkpoint are
+    written, so the run directory keeps its last good checkpoint as the latest."""
+    import jax.numpy as jnp
+
+    problem = None
+    for name in ("loss", "grad_norm", *sorted(metrics)):
+        values = np.asarray(metrics.get(name, ()), dtype=np.float64).reshape(-1)
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            problem = f"iteration {start + int(bad[0]) + 1}: {name} is {values[bad[0]]}"
+            break
+    if problem is None:
+        finite = jax.tree.map(lambda x: jnp.all(jnp.isfinite(x)), state.params)
+        if all(bool(v) for v in jax.tree.leaves(finite)):
+            return
+        problem = (
+            f"iteration {int(state.iteration)}: the parameters are not finite after the "
+            f"chunk from iteration {start + 1}"
+        )
+    latest = ckpt.latest_iteration(out)
+    where = "none yet" if latest is None else f"iteration {latest}"
+    raise FloatingPointError(
+        f"{out}: {problem} (not finite). The run stopped: nothing of this chunk was "
+        f"written, and its latest checkpoint ({where}) is kept (--resume repeats from "
+        "there; a smaller learning rate or max_grad_norm usually helps, in a new run)."
+    )
 
 
 def _append_metrics(out: Path, rows: list[dict], writer) -> None:
