@@ -76,7 +76,6 @@ def parts(reduced: bool, out: Path) -> list[tuple[str, list[str], float]]:
 
 OPTIONAL = {  # package -> what it would add; no part of this run needs any of them
     "pyvrp": "the hindsight reference and the rolling-horizon baseline",
-    "vrplib": "reading instance files",
     "tensorboardX": "TensorBoard logs of training runs",
 }
 

@@ -6,7 +6,7 @@
 # The lent machines reach no package index. Nothing is installed: the project runs from
 # this tree (PYTHONPATH) on the jax, flax, optax, chex and orbax already there, whatever
 # their versions; no pip, no dependency resolution. The optional packages (PyVRP,
-# vrplib, tensorboardX) are used by no part of the run; the summary lists which are
+# tensorboardX) are used by no part of the run; the summary lists which are
 # present. A required package that is missing stops the run here, named.
 set -euo pipefail
 cd "$(dirname "$0")/.."

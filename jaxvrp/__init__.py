@@ -22,6 +22,7 @@ from jaxvrp.env.heuristics import (
 from jaxvrp.env.padding import pad_instance
 from jaxvrp.env.rollout import Policy, Trajectory, batch_reset, rollout
 from jaxvrp.env.types import Instance, Observation, State, TimeStep
+from jaxvrp.env.validation import validate_instance
 from jaxvrp.eval import k_sweep
 from jaxvrp.policy.config import ModelConfig
 from jaxvrp.policy.model import (
@@ -70,4 +71,5 @@ __all__ = [
     "random_policy",
     "read_instance",
     "rollout",
+    "validate_instance",
 ]

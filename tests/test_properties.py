@@ -20,6 +20,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -403,3 +404,74 @@ def test_observed_vehicles_exclude_the_acting_vehicle(episode):
             others = [u for u in range(m) if u != acting]
             nearest = sorted(others, key=lambda u: (rel[u, 0] ** 2 + rel[u, 1] ** 2, u))[:k1]
             assert seen.tolist() == nearest, f"{where}: not the k1 nearest vehicles"
+
+
+# ------------------------------------------------------------------ instance files
+
+
+def _mutations():
+    """A strategy of edits of a file's lines: delete, duplicate, swap, change a number,
+    insert random bytes (as text, or raw)."""
+    line = st.integers(0, 10_000)
+    number = st.one_of(
+        st.integers(-1000, 100_000).map(str),
+        st.floats(allow_nan=True, allow_infinity=True).map(repr),
+        st.sampled_from(["nan", "-inf", "1e309", "0x10", "1,5", "", "-0"]),
+    )
+    return st.lists(
+        st.one_of(
+            st.tuples(st.just("delete"), line),
+            st.tuples(st.just("duplicate"), line),
+            st.tuples(st.just("swap"), line, line),
+            st.tuples(st.just("number"), line, st.integers(0, 10), number),
+            st.tuples(st.just("bytes"), line, st.binary(min_size=1, max_size=8)),
+        ),
+        min_size=1,
+        max_size=4,
+    )
+
+
+def _mutate(text: str, edits) -> bytes:
+    lines = text.splitlines()
+    raw = None
+    for edit in edits:
+        if not lines:
+            break
+        kind, i = edit[0], edit[1] % len(lines)
+        if kind == "delete":
+            del lines[i]
+        elif kind == "duplicate":
+            lines.insert(i, lines[i])
+        elif kind == "swap":
+            j = edit[2] % len(lines)
+            lines[i], lines[j] = lines[j], lines[i]
+        elif kind == "number":
+            tokens = lines[i].split()
+            if tokens:
+                tokens[edit[2] % len(tokens)] = edit[3]
+                lines[i] = "   ".join(tokens)
+        else:  # raw bytes spliced into the encoded file at that line
+            before = "\n".join(lines[:i]).encode()
+            raw = before + edit[2] + "\n".join(lines[i:]).encode()
+    return raw if raw is not None else "\n".join(lines).encode()
+
+
+@pytest.mark.parametrize("fmt", ["solomon", "vrplib"])
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(edits=_mutations())
+def test_a_mutated_instance_file_reads_as_a_valid_instance_or_raises_value_error(
+    tmp_path_factory, fmt, edits
+):
+    from test_eval import SOLOMON, VRPLIB
+
+    from jaxvrp import read_instance, validate_instance
+
+    path = tmp_path_factory.mktemp("mutated") / f"{fmt}.txt"
+    path.write_bytes(_mutate(SOLOMON if fmt == "solomon" else VRPLIB, edits))
+    try:
+        config, instance = read_instance(path, num_vehicles=2)
+    except ValueError as e:
+        assert str(path) in str(e)  # every message names the file
+        return
+    validate_instance(config, instance)  # whatever reads is an instance the env can play
+    assert config.num_customers >= 1 and config.horizon > 0

@@ -26,6 +26,7 @@ from jaxvrp.env.heuristics import (
 from jaxvrp.env.padding import pad_instance
 from jaxvrp.env.rollout import Policy, Trajectory, batch_reset, rollout
 from jaxvrp.env.types import Instance, Observation, State, TimeStep
+from jaxvrp.env.validation import validate_instance
 
 __all__ = [
     "ABSENT",
@@ -51,4 +52,5 @@ __all__ = [
     "pad_instance",
     "random_policy",
     "rollout",
+    "validate_instance",
 ]

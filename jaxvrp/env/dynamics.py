@@ -17,6 +17,7 @@ from jaxvrp.env.observation import (
 )
 from jaxvrp.env.padding import check_sizes, present_customers, present_vehicles
 from jaxvrp.env.types import Instance, Observation, State, TimeStep
+from jaxvrp.env.validation import check_shapes, is_concrete, validate_instance
 
 
 class VRPTW:
@@ -297,28 +298,14 @@ class VRPTW:
         return jnp.asarray(int(np.clip(int(value), -1, n + 1)), jnp.int32)
 
     def _check_instance(self, instance: Instance) -> None:
-        n, m = self.config.num_customers, self.config.num_vehicles
-        expected = {
-            "depot_xy": (2,),
-            "customer_xy": (n, 2),
-            "ready": (n,),
-            "due": (n,),
-            "service": (n,),
-            "has_tw": (n,),
-            "price": (n,),
-            "reveal": (n,),
-            "speed": (m, n + 1),
-        }
-        if not isinstance(instance, Instance):
-            raise ValueError(f"instance must be a jaxvrp.Instance; got {type(instance).__name__}")
-        for name, shape in expected.items():
-            got = tuple(np.shape(getattr(instance, name)))
-            if got != shape:
-                raise ValueError(
-                    f"instance.{name} must have shape {shape} for N={n}, M={m} "
-                    f"(a single instance; vmap init for batches); got {got}"
-                )
-        check_sizes(instance)
+        """Shapes and sizes always; every value too when the instance is concrete
+        (`validate_instance`; inside `jit` the values are taken as given, as its module
+        docstring says)."""
+        check_shapes(self.config, instance)
+        if is_concrete(instance):
+            validate_instance(self.config, instance)
+        else:
+            check_sizes(instance)
 
 
 def _min_argmin(x: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -1,5 +1,6 @@
 """Real instances: Solomon-format and VRPLIB-format VRPTW files as an `EnvConfig` and an
-`Instance` (SPEC section 7), read with the `vrplib` package.
+`Instance` (SPEC section 7), read by a strict parser of their own that names the line of
+anything wrong.
 
 Mapping (decisions where the formats and the spec are silent):
 - node 0 of the file (VRPLIB: its single depot) is the depot; the other nodes, in file
@@ -8,15 +9,24 @@ Mapping (decisions where the formats and the spec are silent):
 - the horizon H is the depot's due time; a customer's window is [ready, due] on the
   arrival (as in the environment); `has_tw` marks a window narrower than [0, H];
 - the depot's window must start at 0 and every customer's lie inside [0, H]; service
-  times as given; every customer is known at t = 0 (reveal 0) with the
-  configured price; demands and vehicle capacity are ignored (the problem has none), and
-  so is the file's vehicle count: `num_vehicles` is the caller's;
+  times as given, >= 0; coordinates >= 0 (the environment's positions lie in
+  [0, grid_size]: translate a file with negative ones); every customer is known at t = 0
+  (reveal 0) with the configured price; demands and vehicle capacity are ignored (the
+  problem has none), and so is the file's vehicle count: `num_vehicles` is the caller's;
 - travel speeds: exactly the mean speed with `speed_std` 0 (deterministic travel), else
   N(1, speed_std^2) per (vehicle, destination node), clipped below at 0.1, from `key`;
 - `grid_size` of the returned config: the largest coordinate rounded up (it scales no
   policy trained elsewhere: `jaxvrp.eval` keeps a policy's training scales).
-Anything the environment cannot represent (windows past the horizon, two depots,
-non-Euclidean VRPLIB distances, ...) stops with a `ValueError` naming the file.
+
+What the parser accepts: Solomon files with a `CUSTOMER` section whose rows (after its
+`CUST NO.` header line, if any) hold exactly seven numbers, customer numbers 0, 1, 2, ... in order;
+VRPLIB files with `DIMENSION`, `EDGE_WEIGHT_TYPE : EUC_2D` (or none), and the
+`NODE_COORD_SECTION`, `TIME_WINDOW_SECTION`, `SERVICE_TIME_SECTION` (and optionally
+`DEMAND_SECTION`, `DEPOT_SECTION`) each with DIMENSION rows of node ids 1..DIMENSION in
+order. Every number must be finite. Anything else, and anything the environment cannot
+represent (windows past the horizon, two depots, non-Euclidean distances, a depot only,
+...), stops with a `ValueError` naming the file and, where there is one, the line.
+Files of any size are read in one pass (10,000 customers in well under a second).
 """
 
 from __future__ import annotations
@@ -34,16 +44,154 @@ from jaxvrp.env.config import EnvConfig
 from jaxvrp.env.types import Instance
 
 
-def _format_of(path: Path, text: str) -> str:
-    upper = text.upper()
-    if "NODE_COORD_SECTION" in upper:
+class _File:
+    """A file's lines and the errors that name it."""
+
+    def __init__(self, path: Path, text: str):
+        self.path = path
+        self.lines = text.splitlines()
+
+    def error(self, line: int | None, msg: str) -> ValueError:
+        where = f"{self.path}" if line is None else f"{self.path}, line {line}"
+        return ValueError(f"{where}: {msg}")
+
+    def numbers(self, i: int, count: int | None, what: str) -> list[float]:
+        """The finite numbers of line index `i` (`count` of them unless None)."""
+        tokens = self.lines[i].split()
+        if count is not None and len(tokens) != count:
+            raise self.error(i + 1, f"{what} needs {count} numbers; got {len(tokens)}: "
+                             f"{self.lines[i].strip()!r}")  # fmt: skip
+        out = []
+        for t in tokens:
+            try:
+                x = float(t)
+            except ValueError:
+                raise self.error(i + 1, f"{t!r} is not a number ({what})") from None
+            if not math.isfinite(x):
+                raise self.error(i + 1, f"{t!r} is not a finite number ({what})")
+            out.append(x)
+        return out
+
+
+def _format_of(f: _File) -> str:
+    upper = [line.strip().upper() for line in f.lines]
+    if any(line.startswith("NODE_COORD_SECTION") for line in upper):
         return "vrplib"
     if "CUSTOMER" in upper and "VEHICLE" in upper:
         return "solomon"
-    raise ValueError(
-        f"{path}: neither a Solomon file (VEHICLE and CUSTOMER sections) nor a VRPLIB "
-        "file (NODE_COORD_SECTION)"
+    raise f.error(
+        None,
+        "neither a Solomon file (VEHICLE and CUSTOMER sections) nor a VRPLIB file "
+        "(NODE_COORD_SECTION)",
     )
+
+
+def _node_id(f: _File, i: int, x: float, expected: int, what: str) -> None:
+    if x != expected:
+        raise f.error(i + 1, f"{what} number {x:g} where {expected} was expected (numbers "
+                      "run 0, 1, 2, ... in order, each once)" if what == "customer" else
+                      f"{what} row for node {x:g} where node {expected} was expected (rows "
+                      "run 1..DIMENSION in order, each once)")  # fmt: skip
+
+
+def _read_solomon(f: _File):
+    """(xy [n+1, 2], windows [n+1, 2], service [n+1], line of each node)."""
+    # The table starts after the CUSTOMER line and its column header ("CUST NO. ...").
+    upper = [line.strip().upper() for line in f.lines]
+    header = upper.index("CUSTOMER")
+    nonblank = [i for i in range(header + 1, len(f.lines)) if upper[i]]
+    if nonblank and upper[nonblank[0]].startswith("CUST"):
+        header = nonblank[0]
+    rows, lines = [], []
+    for i in range(header + 1, len(f.lines)):
+        if not f.lines[i].strip():
+            continue
+        nums = f.numbers(i, 7, "a customer row (number, x, y, demand, ready, due, service)")
+        _node_id(f, i, nums[0], len(rows), "customer")
+        rows.append(nums)
+        lines.append(i + 1)
+    if not rows:
+        raise f.error(None, "the customer table is empty")
+    a = np.asarray(rows, np.float64)
+    return a[:, 1:3], a[:, 4:6], a[:, 6], lines, 0
+
+
+def _read_vrplib(f: _File):
+    """(xy [n+1, 2], windows [n+1, 2], service [n+1], line of each node, depot index)."""
+    spec, sections, current = {}, {}, None
+    for i, raw in enumerate(f.lines):
+        line = raw.strip()
+        if not line:
+            continue
+        head = line.split()[0].rstrip(":").upper()
+        if head == "EOF":
+            break
+        if head.endswith("_SECTION"):
+            if head in sections:
+                raise f.error(i + 1, f"a second {head}")
+            current = sections[head] = []
+            continue
+        if current is None:
+            if ":" not in line:
+                raise f.error(i + 1, f"expected 'KEY : value' before the sections; got {line!r}")
+            key, value = line.split(":", 1)
+            spec[key.strip().upper()] = (value.strip(), i + 1)
+            continue
+        current.append(i)
+    if "DIMENSION" not in spec:
+        raise f.error(None, "no DIMENSION")
+    dim_text, dim_line = spec["DIMENSION"]
+    try:
+        dim = int(dim_text)
+    except ValueError:
+        raise f.error(dim_line, f"DIMENSION {dim_text!r} is not an integer") from None
+    if dim < 1:
+        raise f.error(dim_line, f"DIMENSION must be >= 1; got {dim}")
+    weights = spec.get("EDGE_WEIGHT_TYPE", ("EUC_2D", None))[0].upper()
+    if weights != "EUC_2D":
+        raise f.error(
+            spec["EDGE_WEIGHT_TYPE"][1],
+            f"EDGE_WEIGHT_TYPE {weights}; the environment's travel times are Euclidean "
+            "distances between the coordinates (EUC_2D only)",
+        )
+
+    def table(name: str, width: int, required: bool = True) -> np.ndarray | None:
+        if name not in sections:
+            if not required:
+                return None
+            raise f.error(None, f"no {name} (a VRPTW file needs coordinates, time windows "
+                          "and service times)")  # fmt: skip
+        rows = sections[name]
+        if len(rows) != dim:
+            where = f"lines {rows[0] + 1}-{rows[-1] + 1}" if rows else "no rows"
+            raise f.error(None, f"DIMENSION is {dim} but {name} has {len(rows)} rows ({where})")
+        out = []
+        for j, i in enumerate(rows):
+            nums = f.numbers(i, 1 + width, f"a {name} row (node id and {width} numbers)")
+            _node_id(f, i, nums[0], j + 1, name)
+            out.append(nums[1:])
+        return np.asarray(out, np.float64).reshape(dim, width)
+
+    xy = table("NODE_COORD_SECTION", 2)
+    tw = table("TIME_WINDOW_SECTION", 2)
+    service = table("SERVICE_TIME_SECTION", 1)[:, 0]
+    table("DEMAND_SECTION", 1, required=False)  # checked, then ignored
+    depot = 0
+    if "DEPOT_SECTION" in sections:
+        ids = []
+        for i in sections["DEPOT_SECTION"]:
+            for x in f.numbers(i, None, "DEPOT_SECTION"):
+                if x == -1:
+                    break
+                ids.append((x, i + 1))
+        if len(ids) != 1:
+            raise f.error(None, f"{len(ids)} depots in DEPOT_SECTION; the environment has one")
+        ((x, line),) = ids
+        if x != int(x) or not 1 <= x <= dim:
+            raise f.error(line, f"depot {x:g} is not a node id 1..{dim}")
+        depot = int(x) - 1
+    lines = [sections["NODE_COORD_SECTION"][j] + 1 for j in range(dim)]
+    return xy, tw, service, lines, depot
 
 
 def read_instance(
@@ -63,8 +211,6 @@ def read_instance(
     is its own). A missing, malformed or unrepresentable file raises
     `ValueError` naming the file and what is wrong; so does `speed_std` > 0 without a
     `key`, or buffers smaller than the file."""
-    import vrplib
-
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: no such file")
@@ -73,77 +219,52 @@ def read_instance(
     if speed_std > 0 and key is None:
         raise ValueError("speed_std > 0 needs a PRNG key to draw the travel speeds")
     try:
-        text = path.read_text()
+        text = path.read_bytes().decode("utf-8")
     except UnicodeDecodeError:
-        raise ValueError(f"{path}: not a text file") from None
-    fmt = _format_of(path, text)
-    try:
-        data = vrplib.read_instance(path, instance_format=fmt, compute_edge_weights=False)
-    except Exception as e:  # vrplib raises many kinds on malformed input
-        raise ValueError(
-            f"{path}: cannot be read as a {fmt} file ({type(e).__name__}: {e})"
-        ) from None
-
-    def field(name: str, shape_tail: tuple[int, ...]) -> np.ndarray:
-        if name not in data:
-            raise ValueError(
-                f"{path}: no {name} data (a VRPTW file needs coordinates, "
-                "time windows and service times)"
-            )
-        try:
-            x = np.asarray(data[name], np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"{path}: {name} is not numeric") from None
-        if x.ndim != 1 + len(shape_tail) or x.shape[1:] != shape_tail:
-            raise ValueError(f"{path}: {name} has shape {x.shape}, expected [nodes, *{shape_tail}]")
-        if not np.all(np.isfinite(x)):
-            raise ValueError(f"{path}: {name} holds a non-finite value")
-        return x
-
-    weights = str(data.get("edge_weight_type", "EUC_2D")).upper()
-    if weights != "EUC_2D":
-        raise ValueError(
-            f"{path}: EDGE_WEIGHT_TYPE {weights}; the environment's travel times are "
-            "Euclidean distances between the coordinates (EUC_2D only)"
-        )
-    xy = field("node_coord", (2,))
-    tw = field("time_window", (2,))
-    service = field("service_time", ())
+        raise ValueError(f"{path}: not a text file (not UTF-8)") from None
+    except OSError as e:
+        raise ValueError(f"{path}: cannot be read ({e})") from None
+    if "\x00" in text:
+        raise ValueError(f"{path}: not a text file (it holds NUL bytes)")
+    f = _File(path, text)
+    xy, tw, service, lines, d = _read_solomon(f) if _format_of(f) == "solomon" else _read_vrplib(f)
     nodes = xy.shape[0]
-    if tw.shape[0] != nodes or service.shape[0] != nodes:
-        raise ValueError(
-            f"{path}: {nodes} coordinates but {tw.shape[0]} time windows and "
-            f"{service.shape[0]} service times"
-        )
-    depots = np.atleast_1d(np.asarray(data.get("depot", [0]))).astype(int)
-    if depots.size != 1:
-        raise ValueError(f"{path}: {depots.size} depots; the environment has one")
-    d = int(depots[0])
-    if not 0 <= d < nodes:
-        raise ValueError(f"{path}: depot index {d} outside the {nodes} nodes")
     order = [d] + [i for i in range(nodes) if i != d]
     xy, tw, service = xy[order], tw[order], service[order]
+    lines = [lines[i] for i in order]
     if nodes < 2:
-        raise ValueError(f"{path}: no customers (a depot only)")
+        raise f.error(lines[0], "no customers (a depot only)")
     horizon = float(tw[0, 1])
     if horizon <= 0:
-        raise ValueError(f"{path}: the depot's due time (the horizon) must be > 0; got {horizon}")
+        raise f.error(lines[0], f"the depot's due time (the horizon) must be > 0; got {horizon}")
     if tw[0, 0] != 0:
-        raise ValueError(
-            f"{path}: the depot's ready time is {tw[0, 0]}; the environment starts every "
-            "vehicle at t = 0 (a depot ready time must be 0)"
+        raise f.error(
+            lines[0],
+            f"the depot's ready time is {tw[0, 0]}; the environment starts every vehicle at "
+            "t = 0 (a depot ready time must be 0)",
+        )
+    bad = np.flatnonzero(np.any(xy < 0, axis=1))
+    if bad.size:
+        j = int(bad[0])
+        raise f.error(
+            lines[j],
+            f"{'the depot' if j == 0 else f'customer {j}'} has the coordinates "
+            f"({xy[j, 0]:g}, {xy[j, 1]:g}); coordinates must be >= 0 (positions lie in "
+            "[0, grid_size]: translate the file's coordinates)",
         )
     ready, due = tw[1:, 0], tw[1:, 1]
     bad = np.flatnonzero((ready < 0) | (due < ready) | (due > horizon))
     if bad.size:
         j = int(bad[0]) + 1
-        raise ValueError(
-            f"{path}: customer {j} has the window [{ready[j - 1]}, {due[j - 1]}]; windows "
-            f"need 0 <= ready <= due <= the horizon {horizon} (the depot's due time)"
+        raise f.error(
+            lines[j],
+            f"customer {j} has the window [{ready[j - 1]}, {due[j - 1]}]; windows need "
+            f"0 <= ready <= due <= the horizon {horizon} (the depot's due time)",
         )
     bad = np.flatnonzero(service[1:] < 0)
     if bad.size:
-        raise ValueError(f"{path}: customer {int(bad[0]) + 1} has a negative service time")
+        j = int(bad[0]) + 1
+        raise f.error(lines[j], f"customer {j} has a negative service time ({service[j]:g})")
     n = nodes - 1
     grid = max(1, math.ceil(float(np.max(np.abs(xy)))))
     fixed = {"num_customers", "num_vehicles", "horizon", "speed_std", "dynamic_ratio"}
