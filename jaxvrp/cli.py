@@ -304,7 +304,9 @@ def _evaluate_parser(sub):
         "--samples",
         type=int,
         default=1,
-        help="1 = greedy decoding; S > 1 = best of S sampled episodes",
+        help="1 = greedy decoding; S > 1 = the best of S sampled episodes on the instance's own "
+        "realised speeds: a choice made with hindsight, not an online decoding (labelled "
+        "'best of S (hindsight)' in every output)",
     )
     p.add_argument("--no-baselines", action="store_true", help="skip the heuristics")
     p.add_argument(

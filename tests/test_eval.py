@@ -148,12 +148,17 @@ def test_tv_is_zero_for_identical_policies_and_grows_as_the_view_shrinks(small_s
 
 def test_rows_hold_counts_that_add_up_and_the_ratio_to_the_expert(small_sweep):
     _, _, result = small_sweep
-    expert = _row(result, EXPERT, 2, 8)
+    # the expert's mean from its per-instance rewards, not from its row
+    expert_mean = float(np.mean(result.rewards[("small", EXPERT, 2, 8)]))
     for r in result.rows:
         # reward = served - late - expired with price = penalty = 1
         assert r["mean"] == pytest.approx(r["served"] - r["late"] - r["expired"], abs=1e-4)
         assert r["served"] + r["late"] + r["expired"] == pytest.approx(SMALL.num_customers)
-        assert r["ratio_to_expert"] == pytest.approx(r["mean"] / expert["mean"])
+        mean = float(np.mean(result.rewards[(r["set"], r["method"], r["k1"], r["k2"])]))
+        assert r["mean"] == pytest.approx(mean, abs=1e-5)
+        assert r["ratio_to_expert"] == pytest.approx(mean / expert_mean, rel=1e-5)
+        # greedy decoding everywhere (samples = 1); the heuristics are rules
+        assert r["decoding"] == ("rule" if r["kind"] == "baseline" else "greedy")
     assert {r["kind"] for r in result.rows} == {"expert", "policy", "baseline"}
     # one compiled program for both runs of the same model (and the PO view)
     timings = {t["method"]: t for t in result.timings}
@@ -466,6 +471,40 @@ def test_stage2_takes_a_shipped_expert_by_name():
     model = ModelConfig.small(variant="fast")
     config = TrainConfig.preset("cpu", "macopo", k2_range=(20, 20), model=model)
     assert make_train(config, "cpu-expert").expert_dir == SHIPPED / "cpu-expert"
+
+
+def test_best_of_s_is_labelled_as_a_choice_made_with_hindsight(tmp_path):
+    from jaxvrp.eval.report import markdown_table, method_name, plot_sweep
+    from jaxvrp.eval.sweep import decoding_label
+
+    assert decoding_label("policy", 1) == "greedy"
+    assert decoding_label("policy", 8) == decoding_label("expert", 8) == "best of 8 (hindsight)"
+    assert decoding_label("baseline", 8) == "rule"
+    base = {"set": "s", "N": 4, "M": 2, "kind": "policy", "k1": 1, "mean": 1.0, "ci95": 0.1,
+            "served": 2.0, "late": 0.5, "expired": 0.5}  # fmt: skip
+    rows = [
+        {**base, "method": "macopo", "decoding": "best of 8 (hindsight)", "axis": "k2", "k2": k}
+        for k in (1, 2)
+    ] + [{**base, "method": "edd", "kind": "baseline", "decoding": "rule", "axis": "k2", "k2": 2}]
+    assert method_name(rows[0]) == "macopo [best of 8 (hindsight)]"
+    assert method_name(rows[2]) == "edd"
+    table = markdown_table(rows)
+    assert "| macopo [best of 8 (hindsight)] | 1 | 1 |" in table and "| edd | 1 | 2 |" in table
+    import matplotlib.pyplot as plt
+
+    seen = []
+    original = plt.Axes.plot
+
+    def record(self, *args, label=None, **kw):
+        seen.append(label)
+        return original(self, *args, label=label, **kw)
+
+    plt.Axes.plot = record
+    try:
+        plot_sweep(rows, tmp_path)
+    finally:
+        plt.Axes.plot = original
+    assert "macopo [best of 8 (hindsight)]" in seen and "edd" in seen
 
 
 def test_best_of_s_samples_keeps_each_instances_best_episode():

@@ -15,9 +15,18 @@ import numpy as np
 from jaxvrp.eval.sweep import EXPERT, HINDSIGHT, SweepResult, set_tag
 
 COLUMNS = (
-    "set", "N", "M", "method", "kind", "axis", "k1", "k2", "mean", "ci95", "served", "late",
+    "set", "N", "M", "method", "kind", "decoding", "axis", "k1", "k2", "mean", "ci95", "served",
+    "late",
     "expired", "decisions", "ratio_to_expert", "fraction_of_hindsight", "tv_mean", "tv_max",
 )  # fmt: skip
+
+
+def method_name(row: dict[str, Any]) -> str:
+    """The method as the tables and plots show it: with its decoding where that was a
+    choice made with hindsight (best of S on the same realised speeds), so that it never
+    stands beside online methods unlabelled."""
+    decoding = row.get("decoding", "")
+    return f"{row['method']} [{decoding}]" if "hindsight" in decoding else row["method"]
 
 
 def markdown_table(rows: list[dict[str, Any]]) -> str:
@@ -33,7 +42,7 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
     ]
     for r in rows:
         lines.append(
-            f"| {r['set']} | {r['method']} | {r['k1']} | {r['k2']} | {r['mean']:.2f} "
+            f"| {r['set']} | {method_name(r)} | {r['k1']} | {r['k2']} | {r['mean']:.2f} "
             f"| +-{r['ci95']:.2f} | {r['served']:.2f} | {r['late']:.2f} | {r['expired']:.2f} "
             f"| {num(r, 'ratio_to_expert', '.3f')} | {num(r, 'fraction_of_hindsight', '.3f')} "
             f"| {num(r, 'tv_mean', '.3f')} | {num(r, 'tv_max', '.3f')} |"
@@ -108,14 +117,15 @@ def plot_sweep(rows: list[dict[str, Any]], out_dir: str | os.PathLike) -> list[P
                 h = np.array([r["ci95"] for r in pts])
                 kind = pts[0]["kind"]
                 style = "-o" if kind == "policy" else "--"
-                line = ax.plot(x, y, style, ms=3, label=method, lw=1.6 if kind == "policy" else 1)
+                name = method_name(pts[0])
+                line = ax.plot(x, y, style, ms=3, label=name, lw=1.6 if kind == "policy" else 1)
                 ax.fill_between(x, y - h, y + h, color=line[0].get_color(), alpha=0.2)
             for r in refs:
                 ax.axhline(
                     r["mean"],
                     ls=":",
                     color="k" if r["method"] == EXPERT else "grey",
-                    label=f"{r['method']} ({r['mean']:.2f})",
+                    label=f"{method_name(r)} ({r['mean']:.2f})",
                 )
             fixed = "k2 = N" if axis == "k1" else "k1 = M-1"
             ax.set(
@@ -123,7 +133,8 @@ def plot_sweep(rows: list[dict[str, Any]], out_dir: str | os.PathLike) -> list[P
                 ylabel="mean total reward",
                 title=f"{set_name}: reward against {axis} ({fixed})",
             )
-            ax.legend(fontsize=7)
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=7)
             ax.grid(alpha=0.3)
             path = out / f"{figure}_{axis}_{tag}.png"
             fig.tight_layout()
@@ -142,7 +153,8 @@ def plot_sweep(rows: list[dict[str, Any]], out_dir: str | os.PathLike) -> list[P
                     if not pts:
                         continue
                     x = [r[axis] for r in pts]
-                    line = ax.plot(x, [r["tv_mean"] for r in pts], "-o", ms=3, label=method)
+                    label = method_name(pts[0])
+                    line = ax.plot(x, [r["tv_mean"] for r in pts], "-o", ms=3, label=label)
                     ax.plot(x, [r["tv_max"] for r in pts], ":", color=line[0].get_color())
                 ax.set(xlabel=axis, title=f"TV(policy, expert) against {axis}")
                 ax.grid(alpha=0.3)

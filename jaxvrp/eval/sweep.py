@@ -23,7 +23,11 @@ its argmax); "mean" is over all live decisions of all instances, "max" the large
 
 Decoding is greedy by default; with `samples` S > 1 each instance keeps the best of S
 sampled episodes (its served / late / expired from that episode), and the TV distance is
-taken over the decisions of all S episodes.
+taken over the decisions of all S episodes. The S episodes play the same instance,
+travel speeds included (they are instance data), so keeping the best one is a choice
+made with hindsight of the realised speeds, not an online decoding: every row says so
+in its `decoding` field (`decoding_label`), and the tables and plots beside the
+method's name.
 
 A learned policy evaluated on another problem size (trained on N = 50, evaluated on
 N = 100) or on a file keeps the feature scales it was trained with (lengths divided by
@@ -142,6 +146,17 @@ class CompareWithExpert:
 
 
 # ------------------------------------------------------------------ evaluation
+
+
+def decoding_label(kind: str, samples: int) -> str:
+    """How a method chose its actions, as every output labels it: "greedy" (learned
+    policies and the expert at S = 1), "best of S (hindsight)" (S > 1: the best of S
+    sampled episodes on the same realised speeds, chosen after seeing them), "rule" (the
+    heuristics), "online re-planning" (the rolling-horizon baseline) or "clairvoyant"
+    (the hindsight reference)."""
+    if kind in ("policy", "expert"):
+        return "greedy" if samples == 1 else f"best of {samples} (hindsight)"
+    return {"baseline": "rule", "rolling": "online re-planning"}.get(kind, "clairvoyant")
 
 
 def make_evaluator(env: VRPTW, build: Callable[[Any], Any], samples: int = 1) -> Callable:
@@ -429,6 +444,9 @@ def sweep_instances(
                     "axis": view.axis,
                     "k1": view.k1,
                     "k2": view.k2,
+                    "decoding": decoding_label(
+                        "rolling" if label == ROLLING else kind, job_samples
+                    ),
                     **summarise(res),
                 }
             )
@@ -467,6 +485,7 @@ def sweep_instances(
             "axis": "full",
             "k1": m - 1,
             "k2": n,
+            "decoding": decoding_label("reference", 1),
             **summarise(res),
         }
         del row["decisions"]
