@@ -404,8 +404,11 @@ def test_cli_evaluates_a_file_with_baselines_and_hindsight(tmp_path, capsys):
         assert (out / name).stat().st_size > 0
     hindsight = next(r for r in data["rows"] if r["method"] == "hindsight")
     expert = next(r for r in data["rows"] if r["method"] == EXPERT)
-    assert hindsight["late"] == 0
-    assert expert["fraction_of_hindsight"] == pytest.approx(expert["mean"] / hindsight["mean"])
+    # Two vehicles reach all three customers in their windows (5 km by 20-40, 10 km any
+    # time, 20 km by 50-90): the clairvoyant plan serves all three on time.
+    assert (hindsight["served"], hindsight["late"], hindsight["mean"]) == (3.0, 0.0, 3.0)
+    expert_reward = expert["served"] - expert["late"] - expert["expired"]  # price = penalty = 1
+    assert expert["fraction_of_hindsight"] == pytest.approx(expert_reward / 3.0, abs=1e-6)
     (timing,) = [t for t in data["timings"] if t["method"] == "hindsight"]
     assert timing["solver_s_per_instance"] > 0 and timing["late"] == 0
     assert "hindsight" in capsys.readouterr().out

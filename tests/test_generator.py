@@ -152,9 +152,14 @@ def test_same_key_gives_the_same_instance_and_different_keys_differ():
     assert len(speeds) == NUM_INSTANCES - 1
 
 
-def test_generate_is_deterministic_across_calls():
-    again = jax.device_get(generator("dynamic_hetero")(make_keys(NUM_INSTANCES)))
-    jax.tree.map(np.testing.assert_array_equal, batch("dynamic_hetero"), again)
+def test_an_instance_generated_alone_equals_its_row_of_the_batch():
+    """`generate` is a function of its key only: unbatched (another program)
+    it gives the batch's row for that key."""
+    env = VRPTW(config_of("dynamic_hetero"))
+    key = make_keys(NUM_INSTANCES)[3]
+    alone = jax.jit(env.generate)(key)
+    row = jax.tree.map(lambda x: x[3], batch("dynamic_hetero"))
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-5), alone, row)
 
 
 # ---------------------------------------------------------------------------- positions

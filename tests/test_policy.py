@@ -209,26 +209,23 @@ def test_apply_traces_once(model_params):
     apply(params, ts2.observation)
 
 
-def test_params_pass_through_jit_scan_and_files(model_params, tmp_path):
+def test_params_survive_the_librarys_checkpoint_files(model_params, tmp_path):
+    """Parameters saved and restored the way training does (orbax, `jaxvrp.train.
+    checkpoint`) give the same policy."""
+    from jaxvrp.train import TrainConfig
+    from jaxvrp.train import checkpoint as ckpt
+    from jaxvrp.train.stages import Stage
+
     model, params = model_params
     env = VRPTW(ENV)
     _, ts = env.reset(jax.random.key(8), K1, K2)
     ref = model.apply(params, ts.observation)
-    same = jax.jit(lambda p: p)(params)
-    chex.assert_trees_all_equal(same, params)
-
-    def body(p, _):  # parameters as a scan carry
-        return jax.tree.map(lambda x: x * 1.0, p), None
-
-    scanned, _ = jax.lax.scan(body, params, None, length=3)
-    chex.assert_trees_all_equal(scanned, params)
-    leaves, treedef = jax.tree.flatten(params)
-    np.savez(tmp_path / "p.npz", *[np.asarray(x) for x in leaves])
-    with np.load(tmp_path / "p.npz") as f:
-        loaded = jax.tree.unflatten(
-            treedef, [jnp.asarray(f[f"arr_{i}"]) for i in range(len(leaves))]
-        )
-    chex.assert_trees_all_equal(model.apply(loaded, ts.observation), ref)
+    stage = Stage.create(TrainConfig(model=model.model_config, env=ENV, batch_size=2))
+    state = stage.init(jax.random.key(3), params)
+    ckpt.save_checkpoint(tmp_path, state)
+    restored = ckpt.restore_checkpoint(tmp_path, jax.eval_shape(lambda: state))
+    chex.assert_trees_all_equal(restored, state)
+    chex.assert_trees_all_equal(model.apply(restored.params, ts.observation), ref)
 
 
 def test_model_config_validation():
@@ -541,10 +538,19 @@ def test_cached_and_episode_paths_equal_apply(model_params):
     model, params = model_params
     env = VRPTW(ENV)
     state, ts = mid_episode(env, 27)
-    for obs in [ts.observation, env.observe_full(state)]:
+    _, later = mid_episode(env, 27, steps=9)
+    episode = jax.jit(model.apply_episode)
+    for obs, other in [(ts.observation, later.observation), (env.observe_full(state), None)]:
         (la, va), (lc, vc) = both_paths(model, params, state, obs)
         np.testing.assert_allclose(lc, la, rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(vc, va, rtol=1e-5, atol=1e-5)
+        # the episode path: T observations of one episode in one call
+        other = obs if other is None else other
+        stacked = jax.tree.map(lambda a, b: jnp.stack([a, b]), obs, other)
+        le, ve = episode(params, state.instance, stacked)
+        lb, vb = model.apply(params, other)
+        np.testing.assert_allclose(le, np.stack([la, lb]), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(ve, np.stack([va, vb]), rtol=1e-5, atol=1e-5)
 
 
 def test_cached_slot_path_above_the_unroll_bound_equals_apply(shared_model, monkeypatch):

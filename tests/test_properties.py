@@ -231,7 +231,9 @@ def test_total_reward_is_served_price_minus_late_and_expired_penalties(episode):
         np.testing.assert_allclose(final_state.total_reward[b], expected, rtol=1e-6, atol=1e-5)
         summed = init_ts.reward[b] + traj.reward[b].sum()
         np.testing.assert_allclose(final_state.total_reward[b], summed, rtol=1e-6, atol=1e-5)
-        assert -cfg.num_customers * cfg.penalty <= expected <= price.sum()
+        # rule 5's bounds on what the environment reports
+        total = float(final_state.total_reward[b])
+        assert -cfg.num_customers * cfg.penalty - 1e-4 <= total <= float(price.sum()) + 1e-4
         assert not traj.reward[b][~traj.valid[b]].any(), "reward after the end"
 
 
@@ -317,8 +319,8 @@ def test_episode_ends_within_max_steps(episode):
     n, m = cfg.num_customers, cfg.num_vehicles
     assert cfg.max_steps == (2 * n + m * (n + 1) if cfg.dynamic_ratio > 0 else 2 * n + m)
     assert traj.valid.shape[1] == cfg.max_steps
+    # every episode ended within the scan's max_steps iterations (the scan has no more)
     assert final_ts.done.all() and final_state.done.all()
-    assert (traj.valid.sum(axis=1) <= cfg.max_steps).all()
     np.testing.assert_array_equal(final_state.step_count, traj.valid.sum(axis=1))
 
 
@@ -331,8 +333,8 @@ def test_pure_random_and_always_depot_policies_end_within_max_steps(seed, name):
         _, _, _, final_state, final_ts, traj = simulate(
             (name, seed, (cfg.K1,) * BATCH, (cfg.K2,) * BATCH, 0.0, p_depot, ratio, False)
         )
-        assert final_ts.done.all()
-        assert (traj.valid.sum(axis=1) <= cfg.max_steps).all()
+        assert final_ts.done.all()  # ended within the scan's max_steps iterations
+        assert (traj.valid.sum(axis=1) >= 1).all()  # and took at least one decision
 
 
 def _sort_keys(dx: np.ndarray, dy: np.ndarray, ids: np.ndarray) -> list[tuple[float, int]]:

@@ -165,17 +165,40 @@ def test_render_and_save_a_random_episode(tmp_path):
     fig = render_episode(config, instance, traj, final.status, title="random N=20")
     assert len(fig.axes) == 2
     assert "random N=20" in fig._suptitle.get_text()
+    # the map's markers: every customer at its position, by its final status
+    status = np.asarray(final.status)
+    xy = np.asarray(instance.customer_xy)
+    drawn = [np.asarray(c.get_offsets()) for c in fig.axes[0].collections]
+    for code in (SERVED, LATE):
+        if (status == code).any():
+            assert any(
+                d.shape == xy[status == code].shape and np.allclose(d, xy[status == code])
+                for d in drawn
+            ), code
     path = save_episode_png(tmp_path / "episode.png", config, instance, traj, final.status)
     assert path == tmp_path / "episode.png"
-    data = path.read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+    import matplotlib.image
+
+    pixels = matplotlib.image.imread(path)
+    assert pixels.ndim == 3 and pixels.shape[1] > pixels.shape[0]  # the wide figure
+    assert pixels[..., :3].std() > 0.05  # drawn on, not a blank canvas
 
 
 def test_render_the_hand_built_episode(tmp_path):
     pytest.importorskip("matplotlib")
     final, traj = tiny_episode()
     path = save_episode_png(tmp_path / "tiny.png", TINY_CONFIG, tiny_instance(), traj, final.status)
-    assert path.stat().st_size > 0
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # What the map draws is the hand-computed schedule: v0 depot -> c1 (3, 4) -> depot
+    # (its invalid choice), v1 depot -> c3 (8, 6) -> depot -> c2 (6, 8); c1 and c2
+    # served, c3 late, c2 (reveal 25) ringed as a dynamic request.
+    fig = render_episode(TINY_CONFIG, tiny_instance(), traj, final.status)
+    ax = fig.axes[0]
+    routes = [np.asarray(line.get_xydata()).tolist() for line in ax.lines]
+    assert routes == [[[0, 0], [3, 4], [0, 0]], [[0, 0], [8, 6], [0, 0], [6, 8]]]
+    markers = [np.asarray(c.get_offsets()).tolist() for c in ax.collections]
+    assert markers[:3] == [[[3, 4], [6, 8]], [[8, 6]], [[6, 8]]]  # served, late, dynamic
+    assert "served 2, late 1, expired 0  |  total reward 1" in fig._suptitle.get_text()
     # An expired customer is drawn like any other (status still pending counts as expired).
     status = np.asarray(final.status).copy()
     status[1] = EXPIRED
