@@ -11,6 +11,7 @@ import dataclasses
 import json
 import math
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -44,9 +45,24 @@ def small_sweep():
     same_as_expert = load_for("cpu-expert", SMALL, "expert as PO policy")
     expert = load_for("cpu-expert", SMALL, EXPERT)
     views = k_grid(SMALL, [2, 8])
-    result = sweep_instances(
-        "small", SMALL, instances, [po, same_as_expert], expert, views=views, progress=False
-    )
+    # Re-tracing guard: the evaluators (one function, counted together by chex) trace
+    # once per compiled program, not once per view: five programs (the expert's, the PO
+    # program both policies share, three heuristics) for the grid's views.
+    from jaxvrp.eval import sweep as sweep_module
+
+    make, programs = sweep_module.make_evaluator, {}
+    chex.clear_trace_counter()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sweep_module, "_PROGRAMS", programs)
+        mp.setattr(
+            sweep_module,
+            "make_evaluator",
+            lambda *a, **kw: chex.assert_max_traces(make(*a, **kw), n=5),
+        )
+        result = sweep_instances(
+            "small", SMALL, instances, [po, same_as_expert], expert, views=views, progress=False
+        )
+    assert len(programs) == 5 and len(views) == 4  # a trace per view would make 8 or more
     return instances, views, result
 
 

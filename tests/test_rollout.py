@@ -234,3 +234,16 @@ def test_batch_reset_validates_concrete_k():
         batch_reset(ENV, jax.random.key(0), 4, 3, 5)
     with pytest.raises(ValueError, match="k2"):
         batch_reset(ENV, jax.random.key(0), 4, 1, jnp.asarray([1, 2, 0, 3]))
+
+
+def test_the_jitted_rollout_traces_once_for_two_batches(batch):
+    """Re-tracing guard: a second batch of the same shapes (other instances, other k)
+    reuses the compiled rollout."""
+    policy = make_nearest_feasible(CONFIG)
+    chex.clear_trace_counter()
+    traced = chex.assert_max_traces(lambda k, s, t: rollout(ENV, policy, k, s, t), n=1)
+    run = jax.jit(traced)
+    other = batch_reset(ENV, jax.random.key(5), 8, 1, 3)
+    first = run(jax.random.key(1), *batch)[0]
+    second = run(jax.random.key(2), *other)[0]
+    assert not np.array_equal(first.total_reward, second.total_reward)

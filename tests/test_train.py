@@ -9,6 +9,7 @@ cache with the subprocesses of the kill-and-resume test.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -32,6 +33,7 @@ from jaxvrp import (
     batch_reset,
     load_policy,
     make_greedy_policy,
+    make_nearest_feasible,
     random_policy,
     rollout,
 )
@@ -112,7 +114,13 @@ def eval_fns():
         final, _, _ = rollout(env, random_policy, jax.random.key(0), states, timesteps)
         return final.total_reward.mean()
 
-    return greedy, random
+    @jax.jit
+    def nearest():
+        rule = make_nearest_feasible(env_config)
+        final, _, _ = rollout(env, rule, jax.random.key(0), states, timesteps)
+        return final.total_reward.mean()
+
+    return greedy, random, nearest
 
 
 # ---------------------------------------------------------------- learning
@@ -123,11 +131,13 @@ def test_stage1_raises_the_greedy_reward_above_its_start_and_the_random_policy(
 ):
     out, config, initial, final = expert_run
     assert config.model == ModelConfig.small(variant="fast") and config.batch_size == 64
-    greedy, random = eval_fns
+    greedy, random, nearest = eval_fns
     start, trained, rand = float(greedy(initial)), float(greedy(final.params)), float(random())
     # On N = 10 the total reward lies in [-10, 10]; 40 iterations of 64 episodes.
+    near = float(nearest())
     assert trained > start + 2.0, (start, trained)
     assert trained > rand + 2.0, (rand, trained)
+    assert trained > near + 1.0, (near, trained)  # ahead of the nearest-feasible rule
     rows = read_metrics(out)
     assert [r["iteration"] for r in rows] == list(range(1, 41))
     first, last = (
@@ -140,6 +150,22 @@ def test_stage1_raises_the_greedy_reward_above_its_start_and_the_random_policy(
 
 def test_stage2_macopo_brings_the_policy_closer_to_the_expert(macopo_run):
     out, config = macopo_run
+    # Its greedy PO policy (k2 = 4 of 10 customers) beats random actions on the same view.
+    env_config, params, _ = load_policy(out)
+    env = VRPTW(env_config)
+    model = PolicyModel.create(config.model, env_config)
+    states, timesteps = batch_reset(env, jax.random.key(98), 256, M - 1, 4)
+
+    @jax.jit
+    def both(params):
+        policy = make_greedy_policy(model, params, record_logits=False)
+        carry = policy.init_carry(states)
+        greedy = rollout(env, policy, jax.random.key(0), states, timesteps, carry)[0]
+        rand = rollout(env, random_policy, jax.random.key(0), states, timesteps)[0]
+        return greedy.total_reward.mean(), rand.total_reward.mean()
+
+    trained, rand = map(float, both(params))
+    assert trained > rand + 1.0, (rand, trained)
     rows = read_metrics(out)
     assert len(rows) == config.iterations
     kl = np.array([r["kl"] for r in rows])
@@ -179,6 +205,105 @@ def test_mapg_never_calls_the_expert_and_macopo_does(monkeypatch):
     with pytest.raises(AssertionError, match="expert was called"):
         jax.eval_shape(macopo.update, state, state.params)
     assert calls == ["macopo"]
+
+
+# ---------------------------------------------------------------- the loss, by hand
+
+
+class _FixedModel:
+    """A stand-in for the policy network: fixed logits and values, whatever the input."""
+
+    def __init__(self, logits, values):
+        self.logits, self.values = jnp.asarray(logits), jnp.asarray(values)
+
+    def apply_batch(self, *args, **kw):
+        return self.logits, self.values
+
+
+def _hand_batch():
+    """One episode of 3 steps (2 live): rewards 1, 2; chosen slots 0, 1; 3 action slots."""
+    mask = jnp.ones((1, 3, 3), bool)
+    obs = type("Obs", (), {"action_mask": mask})()
+    traj = type("Traj", (), {})()
+    traj.valid = jnp.asarray([[True, True, False]])
+    traj.reward = jnp.asarray([[1.0, 2.0, 0.0]])
+    traj.info = {"slot": jnp.asarray([[0, 1, 0]])}
+    traj.observation = traj.full_observation = obs
+    return traj
+
+
+@pytest.mark.parametrize("stage_name", ["expert", "macopo"])
+def test_the_loss_is_composed_as_the_spec_writes_it(stage_name):
+    config = TrainConfig.preset(
+        "cpu", stage_name, env=EnvConfig(num_customers=N, num_vehicles=M), batch_size=1,
+        return_scale=10.0, beta2=0.5, normalize_advantages=False, divergence="kl",
+    )  # fmt: skip
+    stage = Stage.create(config, PolicyModel.create(config.model, config.stage_env))
+    # uniform pi over 3 slots; values V = 0.1, 0.2 (the critic predicts R / return_scale)
+    fixed = _FixedModel(jnp.zeros((1, 3, 3)), jnp.asarray([[0.1, 0.2, 0.0]]))
+    stage = dataclasses.replace(stage, model=fixed)
+    log_mu = None
+    if stage_name == "macopo":  # mu~ = (1, 0, 0): H(mu~ || pi) = log 3, KL = log 3
+        log_mu = jnp.log(jnp.asarray([[[1.0, 1e-30, 1e-30]] * 3]))
+    beta1 = jnp.asarray(0.7)
+    loss, m = stage.loss(None, None, _hand_batch(), log_mu, beta1)
+    # returns R = 3, 2; advantages R - 10 V = 2, 0; pg = -mean(log(1/3) A) = log 3
+    assert float(m["pg_loss"]) == pytest.approx(np.log(3.0), rel=1e-6)
+    # value error against R / 10 = 0.3, 0.2: (0.2^2 + 0) / 2
+    assert float(m["value_loss"]) == pytest.approx(0.02, rel=1e-5)
+    expected = np.log(3.0) + 0.5 * 0.02
+    if stage_name == "macopo":
+        assert float(m["cross_entropy"]) == pytest.approx(np.log(3.0), rel=1e-5)
+        expected += 0.7 * np.log(3.0)
+    assert float(loss) == float(m["loss"]) == pytest.approx(expected, rel=1e-5)
+
+
+def test_logged_totals_first_beta1_step_and_the_divergence_choice(macopo_run):
+    out, config = macopo_run
+    rows = read_metrics(out)
+    for r in rows:  # the logged total is pg + beta2 * value + beta1 * cross-entropy
+        total = r["pg_loss"] + config.beta2 * r["value_loss"] + r["beta1"] * r["cross_entropy"]
+        assert r["loss"] == pytest.approx(total, rel=1e-4, abs=1e-5)
+    # Adam's first step of log beta1 is exactly its step size (sign of the gradient:
+    # up, the divergence starts above its target)
+    assert rows[0]["beta1"] == pytest.approx(config.beta1_init)
+    step = np.log(rows[1]["beta1"]) - np.log(rows[0]["beta1"])
+    assert step == pytest.approx(config.beta1_learning_rate, rel=1e-3)
+    # divergence="cross_entropy" holds beta1 against H(mu~||pi), "kl" against KL
+    for divergence, d, direction in [("kl", 0.5, -1), ("cross_entropy", 2.0, +1)]:
+        cfg = TrainConfig(**{**config.__dict__, "divergence": divergence, "target_divergence": 1.0})
+        stage = Stage.create(cfg, PolicyModel.create(cfg.model, cfg.stage_env))
+        state = stage.init(jax.random.key(0))
+        grads = jax.tree.map(jnp.zeros_like, state.params)
+        metrics = {"kl": jnp.asarray(0.5), "cross_entropy": jnp.asarray(2.0)}
+        new, m = stage.apply_gradients(state, grads, metrics, jax.random.key(1))
+        assert float(m["divergence"]) == d
+        moved = float(new.log_beta1 - state.log_beta1)
+        assert moved == pytest.approx(direction * cfg.beta1_learning_rate, rel=1e-3)
+
+
+def test_gradient_clipping_and_init_from_expert(expert_run):
+    expert_dir, config, _, final = expert_run
+    assert config.max_grad_norm == 1.0  # the cpu preset clips
+    stage = Stage.create(config)
+    state = stage.init(jax.random.key(0))
+    grads = jax.tree.map(lambda x: jnp.full_like(x, 100.0), state.params)
+    new, m = stage.apply_gradients(state, grads, {}, jax.random.key(1))
+    # Adam's first moment holds (1 - b1) x the clipped gradient: norm 0.1 x max_grad_norm
+    adam = new.opt_state[1][0]
+    norm = np.sqrt(sum(float(jnp.sum(x * x)) for x in jax.tree.leaves(adam.mu)))
+    assert norm == pytest.approx(0.1 * config.max_grad_norm, rel=1e-4)
+    assert float(m["grad_norm"]) > 100  # the logged norm is the raw gradient's
+    # init_from_expert: stage 2 starts from the expert's final parameters
+    mapg = TrainConfig(**{**config.__dict__, "stage": "mapg", "init_from_expert": True,
+                          "k2_range": (3, 4)})  # fmt: skip
+    start = make_train(mapg, expert_dir).init_state()
+    chex.assert_trees_all_equal(start.params, final.params)
+    fresh = make_train(TrainConfig(**{**mapg.__dict__, "init_from_expert": False})).init_state()
+    assert not all(
+        np.array_equal(a, b)
+        for a, b in zip(jax.tree.leaves(fresh.params), jax.tree.leaves(final.params), strict=True)
+    )
 
 
 # ---------------------------------------------------------------- resume
@@ -458,7 +583,7 @@ def test_a_stage2_resume_without_its_run_json_or_beside_another_process_stops(
 
 
 def test_a_chunk_that_is_not_finite_stops_the_run_and_keeps_the_last_good_checkpoint(
-    expert_run, tmp_path
+    expert_run, tmp_path, monkeypatch
 ):
     from jaxvrp.train.run import _check_finite
 
@@ -486,9 +611,13 @@ def test_a_chunk_that_is_not_finite_stops_the_run_and_keeps_the_last_good_checkp
     with pytest.raises(FloatingPointError, match="iteration 12: grad_norm is inf"):
         _check_finite(run, metrics, final, 10)
     _check_finite(run, {"loss": np.ones(2), "grad_norm": np.ones(2)}, final, 10)  # finite
-    # the run resumes from its last good checkpoint
-    state = make_train(longer).run(run, resume=True, progress=False)
-    assert int(state.iteration) == 50 and ckpt.latest_iteration(run) == 50
+    # The run resumes from its last good checkpoint. Re-tracing guard: its two chunks of
+    # 10 iterations trace the training chunk once.
+    chex.clear_trace_counter()
+    monkeypatch.setattr(Stage, "run_chunk", chex.assert_max_traces(Stage.run_chunk, n=1))
+    further = TrainConfig(**{**config.__dict__, "iterations": 60})
+    state = make_train(further).run(run, resume=True, progress=False)
+    assert int(state.iteration) == 60 and ckpt.latest_iteration(run) == 60
 
 
 # ---------------------------------------------------------------- outputs
