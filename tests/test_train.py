@@ -315,10 +315,10 @@ def _cli(args, cache_dir, **kw):
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **kw)
 
 
-def test_a_run_killed_mid_run_resumes_to_bit_identical_parameters(expert_run, cache_dir, tmp_path):
-    ref_dir, config, _, final = expert_run
-    out = tmp_path / "killed"
-    args = [*EXPERT_ARGS, "--out", str(out), "--no-progress"]
+def _kill_after_a_checkpoint(args, out, cache_dir, total):
+    """Starts `jaxvrp train ARGS`, SIGKILLs it once a checkpoint exists, plants the
+    debris of a kill (a save cut off half-way, half a metric line past the checkpoint)
+    and returns (the checkpoint it was killed at, the metric file's bytes up to it)."""
     proc = _cli(args, cache_dir)
     deadline = time.time() + 240
     while ckpt.latest_iteration(out) is None and proc.poll() is None and time.time() < deadline:
@@ -327,24 +327,72 @@ def test_a_run_killed_mid_run_resumes_to_bit_identical_parameters(expert_run, ca
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     killed_at = ckpt.latest_iteration(out)
-    assert killed_at is not None and killed_at < config.iterations
+    assert killed_at is not None and killed_at < total
     # A save cut off half-way leaves a temporary directory: it must be ignored.
     tmp = out / ckpt.CHECKPOINTS / f"{killed_at + 10}.orbax-checkpoint-tmp-1"
     tmp.mkdir()
     (tmp / "junk").write_text("partial")
     assert ckpt.latest_iteration(out) == killed_at
+    # The rows up to the checkpoint, as the killed process wrote them.
+    lines = (out / ckpt.METRICS_FILE).read_bytes().splitlines(keepends=True)
+    prefix = b"".join(lines[:killed_at])
+    assert [json.loads(x)["iteration"] for x in lines[:killed_at]] == list(range(1, killed_at + 1))
     # Metric rows past the checkpoint (and half a line) are dropped and recomputed.
     with open(out / ckpt.METRICS_FILE, "a") as f:
         f.write(json.dumps({"iteration": killed_at + 1, "reward": -99.0}) + '\n{"iterat')
+    return killed_at, prefix
+
+
+def _resume(args, out, cache_dir, killed_at, prefix, total):
+    """Resumes the killed run in a new process; checks that it started from the
+    checkpoint: its own word, and the rows up to it byte-identical and untouched."""
     resumed = _cli([*args, "--resume"], cache_dir)
     log = resumed.communicate(timeout=240)[0].decode()
     assert resumed.returncode == 0, log
-    params = ckpt.restore_checkpoint(out, jax.eval_shape(make_train(config).init_state)).params
-    chex.assert_trees_all_equal(params, final.params)
-    rows = read_metrics(out)
-    assert [r["iteration"] for r in rows] == list(range(1, config.iterations + 1))
-    ref = read_metrics(ref_dir)
-    assert [r["reward"] for r in rows] == [r["reward"] for r in ref]
+    assert f"resuming at iteration {killed_at} (iterations {killed_at + 1}-{total}" in log, log
+    assert (out / ckpt.METRICS_FILE).read_bytes().startswith(prefix)
+    assert [r["iteration"] for r in read_metrics(out)] == list(range(1, total + 1))
+
+
+def test_a_macopo_run_killed_mid_run_resumes_to_a_bit_identical_state(
+    expert_run, macopo_run, cache_dir, tmp_path
+):
+    """Every leaf of the final state (parameters, both optimiser states, log beta1, the
+    PRNG key, the iteration) equals the uninterrupted run's."""
+    ref_dir, config = macopo_run
+    out = tmp_path / "killed-macopo"
+    args = [*EXPERT_ARGS, "--stage", "macopo", "--expert", str(expert_run[0]), "--k2-range",
+            "3", "4", "--iterations", "30", "--seed", "4", "--target-divergence", "0.1",
+            "--out", str(out), "--no-progress"]  # fmt: skip
+    killed_at, prefix = _kill_after_a_checkpoint(args, out, cache_dir, config.iterations)
+    _resume(args, out, cache_dir, killed_at, prefix, config.iterations)
+    target = jax.eval_shape(make_train(config, expert_run[0]).init_state)
+    chex.assert_trees_all_equal(
+        ckpt.restore_checkpoint(out, target), ckpt.restore_checkpoint(ref_dir, target)
+    )
+    drop = "chunk_instances_per_s"
+    assert [{k: v for k, v in r.items() if k != drop} for r in read_metrics(out)] == [
+        {k: v for k, v in r.items() if k != drop} for r in read_metrics(ref_dir)
+    ]
+
+
+def test_a_two_device_run_killed_mid_run_resumes_on_one_device(expert_run, cache_dir, tmp_path):
+    """The resumed one-device process continues from the two-device checkpoint exactly
+    as an in-process one-device continuation of the same checkpoint does (every leaf);
+    the two-device part equals one device's only up to rounding, by design."""
+    _, config, _, _ = expert_run
+    out = tmp_path / "killed-2dev"
+    args = [*EXPERT_ARGS, "--out", str(out), "--no-progress"]
+    killed_at, prefix = _kill_after_a_checkpoint(
+        [*args, "--num-devices", "2"], out, cache_dir, config.iterations
+    )
+    copy = tmp_path / "continued-in-process"
+    shutil.copytree(out, copy)
+    _resume([*args, "--num-devices", "1"], out, cache_dir, killed_at, prefix, config.iterations)
+    expected = make_train(config).run(copy, resume=True, progress=False)
+    target = jax.eval_shape(make_train(config).init_state)
+    chex.assert_trees_all_equal(ckpt.restore_checkpoint(out, target), expected)
+    assert json.loads((out / ckpt.CONFIG_FILE).read_text())["num_devices"] == 1
 
 
 # ---------------------------------------------------------------- errors

@@ -91,8 +91,14 @@ class Trainer:
         state = self.stage.replicate(self._prepare(out, resume))
         expert = self.expert_params if self.config.stage == "macopo" else None
         expert = self.stage.replicate(expert)
-        lengths = self.schedule(int(state.iteration))
-        bar = _progress(self.config, int(state.iteration), progress and main)
+        start = int(state.iteration)
+        lengths = self.schedule(start)
+        if resume and main:
+            todo = f"iterations {start + 1}-{self.config.iterations} to run" if lengths else (
+                "nothing left to run")  # fmt: skip
+            print(f"jaxvrp: {out}: resuming at iteration {start} ({todo})", file=sys.stderr,
+                  flush=True)  # fmt: skip
+        bar = _progress(self.config, start, progress and main)
         writer = _tensorboard(out) if main else None
         chunk = self.chunk_fn()
         compiled: dict[int, Any] = {}
