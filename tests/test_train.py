@@ -45,7 +45,12 @@ from jaxvrp.train.stages import Stage
 
 # One xdist worker runs this whole module (pyproject: --dist loadgroup), so the module
 # fixtures train once.
-pytestmark = pytest.mark.xdist_group("train")
+pytestmark = [
+    pytest.mark.xdist_group("train"),
+    # orbax leaves the reads of a damaged store's other arrays unawaited; they surface
+    # as unraisable-exception warnings in whichever test runs next: noise, not failures
+    pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning"),
+]
 
 N, M = 10, 3
 EXPERT_ARGS = [
@@ -561,8 +566,6 @@ def _damage(run_dir, iteration, how):
         target.unlink()
 
 
-# orbax leaves the reads of a damaged store's other arrays unawaited: noise, not failures
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_a_damaged_latest_checkpoint_resumes_from_the_newest_good_one(expert_run, tmp_path, capfd):
     ref_dir, config, _, final = expert_run
     run = tmp_path / "damaged"

@@ -159,7 +159,8 @@ def plot_sweep(rows: list[dict[str, Any]], out_dir: str | os.PathLike) -> list[P
                 ax.set(xlabel=axis, title=f"TV(policy, expert) against {axis}")
                 ax.grid(alpha=0.3)
             axes[0].set_ylabel("TV distance (mean; max dotted)")
-            axes[0].legend(fontsize=7)
+            if axes[0].get_legend_handles_labels()[0]:
+                axes[0].legend(fontsize=7)
             path = out / f"tv_{tag}.png"
             fig.tight_layout()
             fig.savefig(path, dpi=120)
