@@ -386,6 +386,18 @@ def test_malformed_files_stop_with_the_file_and_the_problem_named(tmp_path):
         read_instance(good, 2, speed_std=-1.0)
 
 
+def test_a_file_of_ten_thousand_customers_reads_in_one_pass(tmp_path):
+    rng = np.random.default_rng(0)
+    xy = rng.integers(0, 1000, size=(10_000, 2))
+    rows = "".join(f"{j + 1:6d} {x:5d} {y:5d} 1 0 5000 10\n" for j, (x, y) in enumerate(xy))
+    path = tmp_path / "big.txt"
+    path.write_text(SOLOMON.split("    1       13")[0].replace("200", "5000") + rows)
+    cfg, inst = read_instance(path, num_vehicles=3)
+    assert (cfg.num_customers, cfg.horizon) == (10_000, 5000.0)
+    np.testing.assert_array_equal(inst.customer_xy, xy)
+    assert inst.speed.shape == (3, 10_001)
+
+
 @pytest.mark.parametrize("name,horizon", [("R101", 230.0), ("RC101", 240.0)])
 def test_real_solomon_files_read_when_present(name, horizon):
     from pathlib import Path
