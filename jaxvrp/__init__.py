@@ -12,13 +12,13 @@ from jaxvrp.env.constants import (
     STATUS_NAMES,
 )
 from jaxvrp.env.dynamics import VRPTW
-from jaxvrp.env.files import read_instance
 from jaxvrp.env.heuristics import (
     heuristic_policies,
     make_earliest_due_feasible,
     make_nearest_feasible,
     random_policy,
 )
+from jaxvrp.env.instance_files import read_instance
 from jaxvrp.env.padding import pad_instance
 from jaxvrp.env.rollout import Policy, Trajectory, batch_reset, rollout
 from jaxvrp.env.types import Instance, Observation, State, TimeStep
@@ -33,8 +33,28 @@ from jaxvrp.policy.model import (
     make_sampling_policy,
 )
 from jaxvrp.train import TrainConfig, load_policy, make_train
+from jaxvrp.train.checkpoint import shipped_policies
 
-__version__ = "0.1.0"
+
+def _version() -> str:
+    """The installed package's version (pyproject.toml is its one source); from a
+    source tree on PYTHONPATH, pyproject.toml's own."""
+    from importlib import metadata
+    from pathlib import Path
+
+    try:
+        return metadata.version("jaxvrp")
+    except metadata.PackageNotFoundError:
+        import tomllib
+
+        pyproject = Path(__file__).resolve().parent.parent / "pyproject.toml"
+        try:
+            return tomllib.loads(pyproject.read_text())["project"]["version"]
+        except (OSError, KeyError, tomllib.TOMLDecodeError):
+            return "unknown"
+
+
+__version__ = _version()
 
 __all__ = [
     "ABSENT",
@@ -71,5 +91,6 @@ __all__ = [
     "random_policy",
     "read_instance",
     "rollout",
+    "shipped_policies",
     "validate_instance",
 ]

@@ -16,7 +16,8 @@ import argparse
 import json
 from pathlib import Path
 
-from jaxvrp.eval.shipped import ship, write_figures
+from shipped import ship, write_figures
+
 from jaxvrp.eval.sweep import EXPERT
 from jaxvrp.train.checkpoint import SHIPPED
 

@@ -16,8 +16,7 @@ import json
 from pathlib import Path
 
 from ship_reproduction import figures_of  # scripts/ship_reproduction.py, beside this file
-
-from jaxvrp.eval.shipped import ship
+from shipped import ship
 
 # shipped name: (run directory in RUNS_DIR, label in the sweeps, shipped name of its expert)
 POLICIES = {

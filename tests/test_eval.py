@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import sys
+from pathlib import Path
 
 import chex
 import jax
@@ -19,7 +21,7 @@ import pytest
 from conftest import TINY_CONFIG
 
 from jaxvrp import EXPIRED, SERVED, VRPTW, EnvConfig, heuristic_policies, rollout
-from jaxvrp.env.files import read_instance
+from jaxvrp.env.instance_files import read_instance
 from jaxvrp.env.reference import ReferenceEnv
 from jaxvrp.eval.hindsight import RoutePolicy, replay, routes_array
 from jaxvrp.eval.stats import mean_ci
@@ -400,7 +402,6 @@ def test_a_file_of_ten_thousand_customers_reads_in_one_pass(tmp_path):
 
 @pytest.mark.parametrize("name,horizon", [("R101", 230.0), ("RC101", 240.0)])
 def test_real_solomon_files_read_when_present(name, horizon):
-    from pathlib import Path
 
     path = Path(__file__).resolve().parents[2] / "shared" / "data" / "solomon" / f"{name}.txt"
     if not path.exists():
@@ -465,7 +466,9 @@ def test_cli_evaluates_a_file_with_baselines_and_hindsight(tmp_path, capsys):
 
 
 def test_shipped_policies_reproduce_the_figures_recorded_beside_them():
-    from jaxvrp.eval.shipped import CHECK_INSTANCES, check_rewards, recorded_checks
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from shipped import CHECK_INSTANCES, check_rewards, recorded_checks  # release tooling
+
     from jaxvrp.train.checkpoint import SHIPPED, load_policy, read_config, run_path
 
     recorded = recorded_checks()

@@ -23,6 +23,7 @@ from jaxvrp.env.heuristics import (
     make_nearest_feasible,
     random_policy,
 )
+from jaxvrp.env.instance_files import read_instance
 from jaxvrp.env.padding import pad_instance
 from jaxvrp.env.rollout import Policy, Trajectory, batch_reset, rollout
 from jaxvrp.env.types import Instance, Observation, State, TimeStep
@@ -51,6 +52,7 @@ __all__ = [
     "make_nearest_feasible",
     "pad_instance",
     "random_policy",
+    "read_instance",
     "rollout",
     "validate_instance",
 ]

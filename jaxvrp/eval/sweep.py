@@ -778,7 +778,7 @@ def file_sweep(
     (speeds drawn from `seed` when `speed_std` > 0); `k2_values` above a file's N are
     left out for it; `views` replaces the grid (clipped per file, as in `k_sweep`).
     Otherwise as `k_sweep`."""
-    from jaxvrp.env.files import read_instance
+    from jaxvrp.env.instance_files import read_instance
 
     settings = SweepSettings.create(
         runs, labels, expert, samples=samples, baselines=baselines,
