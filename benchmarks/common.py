@@ -161,13 +161,40 @@ def barrier(rendezvous: str | None, name: str, rank: int, world: int, timeout: f
         time.sleep(0.01)
 
 
+def stamp() -> dict:
+    """When, from which revision and on what a result was measured: every result file
+    carries it (no file renamed by hand to say so)."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        rev = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
+                                "--untracked-files=no"], capture_output=True, text=True,
+                               timeout=10).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        rev, dirty = "", ""
+    facts = cpu_facts()
+    return {
+        "date_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "revision": (rev + ("+dirty" if dirty else "")) or None,
+        "host": f"{facts['cpu']} ({facts['cpu_count']} cores), Python {facts['python']}",
+    }
+
+
 def write_results(name: str, payload: dict, table: str, out_dir: Path | None = None) -> Path:
-    """Writes `name.json` and `name.md` (the table) and returns the JSON path."""
+    """Writes `name.json` and `name.md` (the table), both stamped with the date, the git
+    revision and the host (`stamp`), and returns the JSON path."""
     out_dir = RESULTS if out_dir is None else out_dir
     out_dir.mkdir(parents=True, exist_ok=True)
+    stamped = stamp()
     path = out_dir / f"{name}.json"
-    path.write_text(json.dumps(payload, indent=2))
-    (out_dir / f"{name}.md").write_text(table + "\n")
+    path.write_text(json.dumps({"stamp": stamped, **payload}, indent=2))
+    head = f"Measured {stamped['date_utc']} at revision {stamped['revision']} on {stamped['host']}."
+    (out_dir / f"{name}.md").write_text(f"{head}\n\n{table}\n")
     return path
 
 
