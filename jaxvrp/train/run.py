@@ -93,7 +93,7 @@ class Trainer:
         expert = self.stage.replicate(expert)
         start = int(state.iteration)
         lengths = self.schedule(start)
-        if resume and main:
+        if resume and main and start > 0:  # restored from a checkpoint
             todo = f"iterations {start + 1}-{self.config.iterations} to run" if lengths else (
                 "nothing left to run")  # fmt: skip
             print(f"jaxvrp: {out}: resuming at iteration {start} ({todo})", file=sys.stderr,
