@@ -541,6 +541,100 @@ def _plot(args) -> int:
     return 0
 
 
+def _render_parser(sub):
+    p = sub.add_parser(
+        "render",
+        help="animate one episode (GIF or HTML)",
+        description="One episode of a policy as an animation, a frame per decision: "
+        "vehicles moving, customers appearing, served, late and expired, the acting "
+        "vehicle's observed neighbourhood, the running reward. POLICY: a run directory, "
+        "a shipped policy's name or a heuristic (random, nearest_feasible, "
+        "earliest_due_feasible).",
+    )
+    p.add_argument("policy", help="run directory, shipped policy or heuristic")
+    p.add_argument("--file", type=Path, default=None, help="a Solomon or VRPLIB file")
+    p.add_argument("--vehicles", type=int, default=None, help="fleet size with --file")
+    p.add_argument("--num-customers", type=int, default=None,
+                   help="N of a generated instance (default: the policy's, else 20)")  # fmt: skip
+    p.add_argument("--num-vehicles", type=int, default=None,
+                   help="M of a generated instance (default: the policy's, else 4)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0, help="of the generated instance")
+    p.add_argument("--k1", type=int, default=None, help="vehicles observed (default M-1)")
+    p.add_argument("--k2", type=int, default=None, help="customers observed (default min(20, N))")
+    p.add_argument("--fps", type=float, default=2.0, help="frames (decisions) per second")
+    p.add_argument("--out", type=Path, default=Path("episode.gif"), help=".gif or .html")
+    p.set_defaults(handler=_render)
+
+
+def _render(args) -> int:
+    import dataclasses
+
+    import jax
+
+    from jaxvrp.env.animation import episode_frames, save_episode_animation
+    from jaxvrp.env.config import EnvConfig
+    from jaxvrp.env.dynamics import VRPTW
+    from jaxvrp.env.heuristics import heuristic_policies
+    from jaxvrp.env.rollout import rollout
+    from jaxvrp.env.viewer import take_instance
+
+    if args.out.suffix.lower() not in (".gif", ".html"):
+        raise ValueError(f"--out must end in .gif or .html; got {args.out}")
+    if args.fps <= 0:
+        raise ValueError(f"--fps must be > 0; got {args.fps}")
+    heuristic = args.policy in heuristic_policies(EnvConfig(num_customers=2, num_vehicles=2))
+    trained = None
+    if not heuristic:
+        from jaxvrp.train.checkpoint import read_config, run_path
+
+        trained = read_config(run_path(args.policy)).env  # ValueError names a bad one
+    if args.file is not None:
+        from jaxvrp.env.instance_files import read_instance
+
+        if args.vehicles is None or args.vehicles < 1:
+            raise ValueError("--file needs --vehicles >= 1 (the fleet is not in the file)")
+        config, instance = read_instance(args.file, args.vehicles)
+    else:
+        base = trained if trained is not None else EnvConfig(num_customers=20, num_vehicles=4)
+        n = args.num_customers if args.num_customers is not None else base.num_customers
+        m = args.num_vehicles if args.num_vehicles is not None else base.num_vehicles
+        config = dataclasses.replace(base, num_customers=n, num_vehicles=m, max_k1=None,
+                                     max_k2=None, num_customers_range=None,
+                                     num_vehicles_range=None)  # fmt: skip
+        instance = VRPTW(config).generate(jax.random.key(args.seed))
+    n, m = config.num_customers, config.num_vehicles
+    k1 = m - 1 if args.k1 is None else args.k1
+    k2 = min(20, n) if args.k2 is None else args.k2
+    if not 0 <= k1 <= m - 1:
+        raise ValueError(f"--k1 must be in [0, {m - 1}] (M-1); got {k1}")
+    if not 1 <= k2 <= n:
+        raise ValueError(f"--k2 must be in [1, {n}] (N); got {k2}")
+    env = VRPTW(config)
+    if heuristic:
+        policy, carry_of = heuristic_policies(config)[args.policy], (lambda s: None)
+    else:
+        from jaxvrp.eval.sweep import load_for
+        from jaxvrp.policy.model import ModelPolicy
+
+        loaded = load_for(args.policy, config)
+        policy = ModelPolicy(loaded.model, loaded.params, greedy=True, record_logits=False)
+        carry_of = policy.init_carry
+    state, timestep = env.init(instance, k1, k2)
+    state, timestep = jax.tree.map(lambda x: x[None], (state, timestep))
+
+    @jax.jit
+    def play(key, state, timestep):
+        return rollout(env, policy, key, state, timestep, carry_of(state),
+                       record_observations=True)  # fmt: skip
+
+    final, _, traj = play(jax.random.key(args.seed), state, timestep)
+    frames = episode_frames(config, instance, take_instance(traj, 0), float(timestep.reward[0]))
+    title = f"{args.policy}, N={n}, M={m}, k1={k1}, k2={k2}"
+    path = save_episode_animation(args.out, config, instance, frames, fps=args.fps, title=title)
+    print(f"wrote {path} ({len(frames)} frames; total reward {float(final.total_reward[0]):g})")
+    return 0
+
+
 def enable_compilation_cache() -> None:
     """XLA's persistent compilation cache (`JAXVRP_COMPILATION_CACHE`, default
     ~/.cache/jaxvrp/xla; "off" disables it): a resumed or repeated run skips compiling."""
@@ -561,6 +655,7 @@ def build_parser() -> argparse.ArgumentParser:
     _train_parser(sub)
     _evaluate_parser(sub)
     _plot_parser(sub)
+    _render_parser(sub)
     return parser
 
 
