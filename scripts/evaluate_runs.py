@@ -20,9 +20,10 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from jaxvrp import VRPTW, EnvConfig, ModelPolicy, PolicyModel, heuristic_policies, load_policy
+from jaxvrp import VRPTW, EnvConfig, ModelPolicy, heuristic_policies
 from jaxvrp import rollout as shared_rollout
 from jaxvrp.eval.stats import mean_ci
+from jaxvrp.train import load_run
 from jaxvrp.train.checkpoint import read_config
 
 
@@ -52,10 +53,10 @@ def evaluate_runs(runs: list[tuple[str, Path]], num_instances: int, seed: int = 
     keys = jax.random.split(jax.random.key(seed), num_instances)
     instances = jax.jit(jax.vmap(VRPTW(env_cfg).generate))(keys)
     jobs, views = [], {n}
-    for (label, run_dir), config in zip(runs, configs, strict=True):
-        cfg, params, _ = load_policy(run_dir)
-        model = PolicyModel.create(config.model, cfg)
-        policy = ModelPolicy(model, params, greedy=True, record_logits=False)
+    for label, run_dir in runs:
+        run = load_run(run_dir)
+        cfg = run.env_config
+        policy = ModelPolicy(run.model, run.params, greedy=True, record_logits=False)
         k1, k2 = cfg.K1, cfg.K2
         views.add(k2)
         jobs.append((label, VRPTW(cfg), policy, k1, k2, policy.init_carry))

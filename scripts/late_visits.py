@@ -18,9 +18,9 @@ import itertools
 import jax
 import numpy as np
 
-from jaxvrp import VRPTW, ModelPolicy, PolicyModel, load_policy, rollout
+from jaxvrp import VRPTW, ModelPolicy, rollout
 from jaxvrp.env.constants import EXPIRED, LATE
-from jaxvrp.train.checkpoint import read_config, run_path
+from jaxvrp.train import load_run
 
 BINS = (-np.inf, 0.0, 5.0, 10.0, 20.0, 40.0, np.inf)
 
@@ -29,10 +29,9 @@ def decisions(run_dir: str, num_instances: int, seed: int):
     """(slack [I, T], chosen [I, T], late [I, T], expired [I]) of the run's greedy policy
     with the largest view it was trained for (k1 = K1, k2 = K2). `run_dir` is a run
     directory or the name of a shipped policy."""
-    cfg, params, _ = load_policy(run_dir)
-    model = PolicyModel.create(read_config(run_path(run_dir)).model, cfg)
-    env = VRPTW(cfg)
-    policy = ModelPolicy(model, params, greedy=True, record_logits=False)
+    run = load_run(run_dir)
+    cfg, env = run.env_config, VRPTW(run.env_config)
+    policy = ModelPolicy(run.model, run.params, greedy=True, record_logits=False)
     keys = jax.random.split(jax.random.key(seed), num_instances)
     instances = jax.jit(jax.vmap(env.generate))(keys)
 

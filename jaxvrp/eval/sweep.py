@@ -58,7 +58,7 @@ from jaxvrp.env.rollout import episode_outcomes, rollout
 from jaxvrp.env.types import Instance, State
 from jaxvrp.eval.stats import mean_ci
 from jaxvrp.policy.model import ModelPolicy, PolicyModel, slot_nodes
-from jaxvrp.train.checkpoint import load_policy, read_config, run_path
+from jaxvrp.train.checkpoint import load_run, read_config, run_path
 
 EXPERT = "FO expert"
 HINDSIGHT = "hindsight"
@@ -231,8 +231,8 @@ def load_for(run: str, config: EnvConfig, label: str | None = None) -> LoadedPol
     """The policy of `run` (a run directory or shipped name) built for `config`'s
     problem size with full buffers (K1 = M-1, K2 = N), keeping the feature scales of its
     training (see the module docstring)."""
-    train_cfg = read_config(run_path(run))
-    _, params, _ = load_policy(run)
+    loaded = load_run(run)
+    train_cfg, params = loaded.config, loaded.params
     trained = train_cfg.env
     model_env = dataclasses.replace(
         config,

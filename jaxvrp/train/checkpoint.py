@@ -18,6 +18,7 @@ JSON metadata, restored into a structure built from the config.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -27,6 +28,7 @@ from typing import Any
 
 import jax
 
+from jaxvrp.env.config import EnvConfig
 from jaxvrp.policy.model import PolicyModel
 from jaxvrp.train.config import TrainConfig
 from jaxvrp.train.stages import Stage, TrainState
@@ -311,6 +313,28 @@ def run_path(run_dir_or_name: str | os.PathLike) -> Path:
     return SHIPPED / name
 
 
+@dataclasses.dataclass(frozen=True)
+class LoadedRun:
+    """A trained run, ready to play: what `load_run` gives."""
+
+    path: Path  # the run directory (a shipped policy's inside the package)
+    config: TrainConfig  # the run's config (its model variant resolved)
+    env_config: EnvConfig  # the instances and buffers it was trained for (`stage_env`)
+    model: PolicyModel  # its network, for `env_config`
+    params: Any  # the latest complete checkpoint's parameters
+
+
+def load_run(run_dir_or_name: str | os.PathLike) -> LoadedRun:
+    """The latest complete checkpoint of a run directory of any stage, or of a policy
+    that ships with jaxvrp by name, with its config and its `PolicyModel` (so callers
+    need not rebuild the model). `ValueError` as `load_policy`."""
+    path = run_path(run_dir_or_name)
+    config = read_config(path)
+    state = restore_checkpoint(path, abstract_state(config))
+    model = PolicyModel.create(config.model, config.stage_env)
+    return LoadedRun(path, config, config.stage_env, model, state.params)
+
+
 def load_policy(run_dir_or_name: str | os.PathLike):
     """(env_config, params, apply) of the latest complete checkpoint of a run directory
     of any stage, or of a policy that ships with jaxvrp by name (`shipped_policies()`;
@@ -318,9 +342,6 @@ def load_policy(run_dir_or_name: str | os.PathLike):
     trained for (its buffers K1, K2 those of the trained k), `apply(params,
     observation) -> (logits [1+K2], value [])` the pure single-observation contract.
     Unpickles nothing; a missing, partial or incompatible directory raises
-    `ValueError` naming what is wrong."""
-    path = run_path(run_dir_or_name)
-    config = read_config(path)
-    state = restore_checkpoint(path, abstract_state(config))
-    model = PolicyModel.create(config.model, config.stage_env)
-    return config.stage_env, state.params, model.apply
+    `ValueError` naming what is wrong. `load_run` gives the model and config too."""
+    run = load_run(run_dir_or_name)
+    return run.env_config, run.params, run.model.apply
