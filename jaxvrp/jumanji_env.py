@@ -1,0 +1,109 @@
+"""A Jumanji environment around `VRPTW`, so that Jumanji's wrappers (auto-reset, vmap) and
+the training loops written for Jumanji drive jaxvrp. Needs the optional extra:
+`pip install "jaxvrp[jumanji]"`.
+
+Decisions (where Jumanji's conventions and jaxvrp's differ):
+- the action is a slot of the observation's `action_mask` (0 = the depot, i = the i-th
+  observed customer), as Jumanji's discrete environments take indices into their
+  masks; the adapter maps it to the node (`slot_to_node`) for `VRPTW.step`. A slot
+  outside the mask is executed as the depot and flagged, as in jaxvrp
+  (`extras["invalid_action"]`);
+- the state wraps jaxvrp's `State` with the PRNG key Jumanji's auto-reset reads
+  (`JumanjiState.key`); `reset(key)` draws a fresh instance (`VRPTW.reset`) with the
+  adapter's (k1, k2);
+- the observation is jaxvrp's `Observation` (its spec lists every field); the reward is
+  the step's (float32), the discount 1 until the episode's last step and 0 there;
+  `extras["invalid_action"]` rides along.
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+try:
+    import jumanji
+    from jumanji import specs
+    from jumanji.types import restart, termination, transition
+except ImportError as e:  # pragma: no cover - exercised without the extra
+    raise ImportError('jaxvrp.jumanji_env needs Jumanji: pip install "jaxvrp[jumanji]"') from e
+
+from jaxvrp.env.config import EnvConfig
+from jaxvrp.env.dynamics import VRPTW
+from jaxvrp.env.heuristics import slot_to_node
+from jaxvrp.env.types import Observation, State
+
+
+@struct.dataclass
+class JumanjiState:
+    """jaxvrp's state and the key Jumanji's auto-reset splits for the next episode."""
+
+    env_state: State
+    key: jax.Array  # a PRNG key (`jax.random.key`)
+
+
+class JumanjiVRPTW(jumanji.Environment):
+    """`VRPTW(config)` as a `jumanji.Environment` observed with (k1, k2) (default: the
+    config's buffers K1, K2)."""
+
+    def __init__(self, config: EnvConfig, k1: int | None = None, k2: int | None = None):
+        self.config = config
+        self.env = VRPTW(config)
+        self.k1 = config.K1 if k1 is None else k1
+        self.k2 = config.K2 if k2 is None else k2
+        self.env.check_k(self.k1, self.k2)  # ValueError names a k out of range
+        super().__init__()
+
+    def __repr__(self) -> str:
+        c = self.config
+        return f"JumanjiVRPTW(N={c.num_customers}, M={c.num_vehicles}, k1={self.k1}, k2={self.k2})"
+
+    def reset(self, key: jax.Array):
+        key, sub = jax.random.split(key)
+        state, ts = self.env.reset(sub, self.k1, self.k2)
+        return JumanjiState(state, key), restart(ts.observation, extras=dict(ts.extras))
+
+    def step(self, state: JumanjiState, action: jax.Array):
+        env_state = state.env_state
+        obs = self.env.observe(env_state, env_state.k1, env_state.k2)
+        node = slot_to_node(obs, jnp.asarray(action, jnp.int32))
+        env_state, ts = self.env.step(env_state, node)
+        reward = jnp.asarray(ts.reward, jnp.float32)
+        extras = dict(ts.extras)
+        timestep = jax.lax.cond(
+            ts.done,
+            lambda: termination(reward, ts.observation, extras=extras),
+            lambda: transition(reward, ts.observation, extras=extras),
+        )
+        return JumanjiState(env_state, state.key), timestep
+
+    @cached_property
+    def observation_spec(self) -> specs.Spec[Observation]:
+        k1, k2 = self.config.K1, self.config.K2
+        f32, i32 = jnp.float32, jnp.int32
+        n, m = self.config.num_customers, self.config.num_vehicles
+        return specs.Spec(
+            Observation,
+            "ObservationSpec",
+            self_features=specs.Array((3,), f32, "self_features"),
+            depot_features=specs.Array((3,), f32, "depot_features"),
+            customer_features=specs.Array((k2, 8), f32, "customer_features"),
+            customer_nodes=specs.BoundedArray((k2,), i32, 0, n, "customer_nodes"),
+            customer_mask=specs.Array((k2,), bool, "customer_mask"),
+            action_mask=specs.Array((1 + k2,), bool, "action_mask"),
+            vehicle_features=specs.Array((k1, 5), f32, "vehicle_features"),
+            vehicle_ids=specs.BoundedArray((k1,), i32, 0, m - 1, "vehicle_ids"),
+            vehicle_mask=specs.Array((k1,), bool, "vehicle_mask"),
+            vehicle=specs.BoundedArray((), i32, 0, m - 1, "vehicle"),
+        )
+
+    @cached_property
+    def action_spec(self) -> specs.DiscreteArray:
+        return specs.DiscreteArray(1 + self.config.K2, jnp.int32, "action")
+
+    @cached_property
+    def reward_spec(self) -> specs.Array:
+        return specs.Array((), jnp.float32, "reward")
