@@ -50,6 +50,7 @@ pytestmark = [
     # orbax leaves the reads of a damaged store's other arrays unawaited; they surface
     # as unraisable-exception warnings in whichever test runs next: noise, not failures
     pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning"),
+    pytest.mark.filterwarnings("ignore:coroutine .* was never awaited:RuntimeWarning"),
 ]
 
 N, M = 10, 3
