@@ -10,15 +10,15 @@ and the training plots under --out (default `quickstart/`). About 5 to 10 minute
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
 from pathlib import Path
 
-from evaluate_runs import evaluate_runs, markdown  # scripts/evaluate_runs.py, beside this file
-
 from jaxvrp import ModelConfig, TrainConfig, make_train
 from jaxvrp.cli import enable_compilation_cache
+from jaxvrp.eval import View, fixed_instances, load_for, markdown_table, sweep_instances
 from jaxvrp.train.plots import plot_runs
 
 PO_K2 = 20
@@ -59,9 +59,20 @@ def main() -> None:
     make_train(po_cfg, expert_dir).run(po_dir, resume=True)
 
     print(f"[3/3] greedy evaluation on {args.instances} fixed instances", flush=True)
-    rows = evaluate_runs([("FO expert", expert_dir), ("MACOPO PO policy", po_dir)], args.instances)
-    text = markdown(rows)
-    n, m = po_cfg.env.num_customers, po_cfg.env.num_vehicles
+    # The library's sweep (jaxvrp.eval): the FO expert with the full view, the PO policy
+    # and the heuristics with k2 = 20 and with the full view, on one fixed instance set.
+    env = dataclasses.replace(po_cfg.env, max_k1=None, max_k2=None)
+    n, m = env.num_customers, env.num_vehicles
+    result = sweep_instances(
+        f"N={n} M={m}",
+        env,
+        fixed_instances(env, args.instances, 12345),
+        [load_for(str(po_dir), env, "MACOPO PO policy")],
+        load_for(str(expert_dir), env, "FO expert"),
+        views=[View("k2", m - 1, PO_K2), View("k2", m - 1, n)],
+    )
+    rows = result.rows
+    text = markdown_table(rows)
     plots = plot_runs([expert_dir, po_dir], out)
     elapsed = time.perf_counter() - t_start
     (out / "results.md").write_text(
