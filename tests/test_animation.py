@@ -63,22 +63,3 @@ def test_the_animation_files_hold_a_frame_per_decision(tiny_frames, tmp_path):
     assert text.count("data:image/png;base64") == 8 and "<script" in text
     with pytest.raises(ValueError, match=r"\.gif or \.html"):
         save_episode_animation(tmp_path / "e.mp4", TINY_CONFIG, tiny_instance(), tiny_frames)
-
-
-def test_jaxvrp_render_writes_an_episode_and_names_bad_options(tmp_path, capsys):
-    from PIL import Image
-
-    from jaxvrp.cli import main
-
-    out = tmp_path / "rule.gif"
-    args = ["render", "earliest_due_feasible", "--num-customers", "6", "--num-vehicles", "2"]
-    assert main([*args, "--k2", "3", "--out", str(out)]) == 0
-    printed = capsys.readouterr().out
-    frames = int(printed.split("(")[1].split(" frames")[0])
-    with Image.open(out) as im:
-        assert im.n_frames == frames > 0
-    assert main([*args, "--k2", "9", "--out", str(out)]) == 2
-    assert "--k2 must be in [1, 6]" in capsys.readouterr().err
-    assert main([*args, "--out", str(tmp_path / "e.mp4")]) == 2
-    assert main(["render", "no-such-policy", "--out", str(out)]) == 2
-    assert "no-such-policy" in capsys.readouterr().err

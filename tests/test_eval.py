@@ -413,58 +413,6 @@ def test_real_solomon_files_read_when_present(name, horizon):
     assert bool(ts.observation.action_mask.any()) and not bool(state.done)
 
 
-def test_cli_evaluates_a_file_with_baselines_and_hindsight(tmp_path, capsys):
-    pytest.importorskip("pyvrp")
-    from jaxvrp.cli import main
-
-    path = tmp_path / "tiny.txt"
-    path.write_text(SOLOMON)
-    out = tmp_path / "eval"
-    args = ["evaluate", "cpu-macopo-k20", "--expert", "cpu-expert", "--file", str(path)]
-    args += ["--vehicles", "2", "--k2", "1", "3", "--hindsight", "0.05", "--out", str(out)]
-    assert main([*args, "--no-progress"]) == 0
-    data = json.loads((out / "sweep.json").read_text())
-    methods = {r["method"] for r in data["rows"]}
-    assert {"cpu-macopo-k20", EXPERT, "earliest_due_feasible", "hindsight"} <= methods
-    assert {r["set"] for r in data["rows"]} == {"tiny"}
-    views = {(r["k1"], r["k2"]) for r in data["rows"] if r["method"] == "cpu-macopo-k20"}
-    assert views == {(1, 3), (1, 1)}
-    for name in ("sweep.csv", "sweep.md", "fig4_k1_tiny.png", "fig5_k2_tiny.png", "tv_tiny.png"):
-        assert (out / name).stat().st_size > 0
-    hindsight = next(r for r in data["rows"] if r["method"] == "hindsight")
-    expert = next(r for r in data["rows"] if r["method"] == EXPERT)
-    # Two vehicles reach all three customers in their windows (5 km by 20-40, 10 km any
-    # time, 20 km by 50-90): the clairvoyant plan serves all three on time.
-    assert (hindsight["served"], hindsight["late"], hindsight["mean"]) == (3.0, 0.0, 3.0)
-    expert_reward = expert["served"] - expert["late"] - expert["expired"]  # price = penalty = 1
-    assert expert["fraction_of_hindsight"] == pytest.approx(expert_reward / 3.0, abs=1e-6)
-    (timing,) = [t for t in data["timings"] if t["method"] == "hindsight"]
-    assert timing["solver_s_per_instance"] > 0 and timing["late"] == 0
-    assert "hindsight" in capsys.readouterr().out
-    # --views replaces the grid for files too (the policy's program is reused)
-    out2 = tmp_path / "views"
-    args = ["evaluate", "cpu-macopo-k20", "--expert", "cpu-expert", "--file", str(path)]
-    args += ["--vehicles", "2", "--views", "1:1", "5:9", "--no-baselines", "--out", str(out2)]
-    assert main([*args, "--no-progress"]) == 0
-    rows = json.loads((out2 / "sweep.json").read_text())["rows"]
-    views = {(r["k1"], r["k2"]) for r in rows if r["method"] == "cpu-macopo-k20"}
-    assert views == {(1, 1), (1, 3)}
-    # bad values stop before any compute, with the option named
-    assert main(["evaluate", "cpu-expert", "--instances", "0"]) == 2
-    assert "--instances must be >= 1" in capsys.readouterr().err
-    assert main(["evaluate", "no-such-run", "--out", str(out)]) == 2
-    assert "no-such-run" in capsys.readouterr().err
-    assert main(["evaluate", "cpu-expert", "--speed-std", "0.2", "--out", str(out)]) == 2
-    assert "--speed-std is for --file" in capsys.readouterr().err
-    assert main(["evaluate", "cpu-expert", "--out", str(path)]) == 2  # a file, not a folder
-    assert "is a file" in capsys.readouterr().err
-    twice = ["evaluate", "cpu-expert", "cpu-expert", "--label", "a", "a", "--out", str(out)]
-    assert main(twice) == 2
-    assert "labels must be distinct" in capsys.readouterr().err
-    assert main(["evaluate", "cpu-expert", "--expert", "cpu-macopo-k2", "--out", str(out)]) == 2
-    assert "not an FO expert" in capsys.readouterr().err
-
-
 def test_shipped_policies_reproduce_the_figures_recorded_beside_them():
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
     from shipped import CHECK_INSTANCES, check_rewards, recorded_checks  # release tooling

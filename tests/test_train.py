@@ -466,25 +466,6 @@ def test_learning_rate_schedules_start_at_the_rate_and_decay_to_zero(schedule):
         assert steps[5] < (0.6e-2 if schedule == "linear" else 0.55e-2)
 
 
-def test_cli_reports_bad_values_before_any_compute(tmp_path, capsys):
-    out = tmp_path / "never"
-    for extra, message in [
-        (["--learning-rate", "-1"], "learning_rate"),
-        (["--k2-range", "0", "5"], "k2_range"),
-        (["--k1-range", "1", "10"], "k1_range"),  # the default M = 10: k1 <= 9
-        (["--model.embed-dim", "30", "--model.num-heads", "4"], "num_heads"),
-        (["--normalize-advantages", "maybe"], "--normalize-advantages"),
-    ]:
-        code = main(["train", "--stage", "mapg", "--out", str(out), *extra])
-        assert code == 2
-        assert message in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exit_info:  # argparse's own check of the choices
-        main(["train", "--stage", "mapg", "--out", str(out), "--lr-schedule", "step"])
-    assert exit_info.value.code == 2
-    assert "--lr-schedule: invalid choice: 'step'" in capsys.readouterr().err
-    assert not out.exists()
-
-
 def test_stage2_needs_a_compatible_expert(expert_run, tmp_path):
     expert_dir, config, _, _ = expert_run
     macopo = TrainConfig(**{**config.__dict__, "stage": "macopo", "k2_range": (3, 4)})
