@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from test_eval import SOLOMON
+from test_instance_files import SOLOMON
 
 from jaxvrp.cli import main
 from jaxvrp.eval.sweep import EXPERT

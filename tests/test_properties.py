@@ -464,7 +464,7 @@ def _mutate(text: str, edits) -> bytes:
 def test_a_mutated_instance_file_reads_as_a_valid_instance_or_raises_value_error(
     tmp_path_factory, fmt, edits
 ):
-    from test_eval import SOLOMON, VRPLIB
+    from test_instance_files import SOLOMON, VRPLIB
 
     from jaxvrp import read_instance, validate_instance
 

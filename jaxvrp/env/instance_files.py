@@ -23,10 +23,11 @@ What the parser accepts: Solomon files with a `CUSTOMER` section whose rows (aft
 VRPLIB files with `DIMENSION`, `EDGE_WEIGHT_TYPE : EUC_2D` (or none), and the
 `NODE_COORD_SECTION`, `TIME_WINDOW_SECTION`, `SERVICE_TIME_SECTION` (and optionally
 `DEMAND_SECTION`, `DEPOT_SECTION`) each with DIMENSION rows of node ids 1..DIMENSION in
-order. Every number must be finite. Anything else, and anything the environment cannot
-represent (windows past the horizon, two depots, non-Euclidean distances, a depot only,
-...), stops with a `ValueError` naming the file and, where there is one, the line.
-Files of any size are read in one pass (10,000 customers in well under a second).
+order. Every number must be finite and within +-1e9 (`MAX_ABS`). Anything else, and
+anything the environment cannot represent (windows past the horizon, two depots,
+non-Euclidean distances, a depot only, ...), stops with a `ValueError` naming the file
+and, where there is one, the line. Files of any size are read in one pass (10,000
+customers in well under a second).
 """
 
 from __future__ import annotations
@@ -42,6 +43,10 @@ import numpy as np
 
 from jaxvrp.env.config import EnvConfig
 from jaxvrp.env.types import Instance
+
+# The largest magnitude a number in a file may have: the environment computes in float32
+# (about 7 significant digits), where 1e9 minutes or km already resolve to about 100.
+MAX_ABS = 1e9
 
 
 class _File:
@@ -69,6 +74,11 @@ class _File:
                 raise self.error(i + 1, f"{t!r} is not a number ({what})") from None
             if not math.isfinite(x):
                 raise self.error(i + 1, f"{t!r} is not a finite number ({what})")
+            if abs(x) > MAX_ABS:
+                raise self.error(
+                    i + 1, f"{t!r} is beyond +-{MAX_ABS:g}: the environment computes in "
+                    f"float32, which cannot represent such times and distances ({what})",
+                )  # fmt: skip
             out.append(x)
         return out
 
