@@ -84,15 +84,10 @@ def _cost(compiled) -> dict:
     operations, `jaxvrp.policy.cost.entry_kernels`). FLOPs and bytes are only meaningful
     without loops: a scan or lax.map body is counted once, and so are identical branches
     of several conds."""
-    from jaxvrp.policy.cost import entry_kernels
+    from jaxvrp.policy.cost import compiled_cost
 
-    analysis = compiled.cost_analysis()
-    if isinstance(analysis, (list, tuple)):
-        analysis = analysis[0] if analysis else None
-    analysis = analysis or {}
-    kernels, _ = entry_kernels(compiled.as_text())
-    return {"flops": analysis.get("flops"), "bytes": analysis.get("bytes accessed"),
-            "kernels": kernels}  # fmt: skip
+    cost = compiled_cost(compiled)
+    return {"flops": cost.flops, "bytes": cost.bytes, "kernels": cost.kernels}
 
 
 def bench(fn, *args, repeats: int, budget_s: float) -> dict:

@@ -9,8 +9,8 @@ Decisions (where Jumanji's conventions and jaxvrp's differ):
   outside the mask is executed as the depot and flagged, as in jaxvrp
   (`extras["invalid_action"]`);
 - the state wraps jaxvrp's `State` with the PRNG key Jumanji's auto-reset reads
-  (`JumanjiState.key`); `reset(key)` draws a fresh instance (`VRPTW.reset`) with the
-  adapter's (k1, k2);
+  (`JumanjiState.key`) and the current observation (so a step observes once);
+  `reset(key)` draws a fresh instance (`VRPTW.reset`) with the adapter's (k1, k2);
 - the observation is jaxvrp's `Observation` (its spec lists every field); the reward is
   the step's (float32), the discount 1 until the episode's last step and 0 there;
   `extras["invalid_action"]` rides along.
@@ -43,6 +43,7 @@ class JumanjiState:
 
     env_state: State
     key: jax.Array  # a PRNG key (`jax.random.key`)
+    observation: Observation  # the acting vehicle's current view (maps slots to nodes)
 
 
 class JumanjiVRPTW(jumanji.Environment):
@@ -64,13 +65,13 @@ class JumanjiVRPTW(jumanji.Environment):
     def reset(self, key: jax.Array):
         key, sub = jax.random.split(key)
         state, ts = self.env.reset(sub, self.k1, self.k2)
-        return JumanjiState(state, key), restart(ts.observation, extras=dict(ts.extras))
+        return JumanjiState(state, key, ts.observation), restart(
+            ts.observation, extras=dict(ts.extras)
+        )
 
     def step(self, state: JumanjiState, action: jax.Array):
-        env_state = state.env_state
-        obs = self.env.observe(env_state, env_state.k1, env_state.k2)
-        node = slot_to_node(obs, jnp.asarray(action, jnp.int32))
-        env_state, ts = self.env.step(env_state, node)
+        node = slot_to_node(state.observation, jnp.asarray(action, jnp.int32))
+        env_state, ts = self.env.step(state.env_state, node)
         reward = jnp.asarray(ts.reward, jnp.float32)
         extras = dict(ts.extras)
         timestep = jax.lax.cond(
@@ -78,7 +79,7 @@ class JumanjiVRPTW(jumanji.Environment):
             lambda: termination(reward, ts.observation, extras=extras),
             lambda: transition(reward, ts.observation, extras=extras),
         )
-        return JumanjiState(env_state, state.key), timestep
+        return JumanjiState(env_state, state.key, ts.observation), timestep
 
     @cached_property
     def observation_spec(self) -> specs.Spec[Observation]:

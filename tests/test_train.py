@@ -376,10 +376,7 @@ def test_a_macopo_run_killed_mid_run_resumes_to_a_bit_identical_state(
     chex.assert_trees_all_equal(
         ckpt.restore_checkpoint(out, target), ckpt.restore_checkpoint(ref_dir, target)
     )
-    drop = "chunk_instances_per_s"
-    assert [{k: v for k, v in r.items() if k != drop} for r in read_metrics(out)] == [
-        {k: v for k, v in r.items() if k != drop} for r in read_metrics(ref_dir)
-    ]
+    assert _rows(out) == _rows(ref_dir)
 
 
 def test_a_two_device_run_killed_mid_run_resumes_on_one_device(expert_run, cache_dir, tmp_path):

@@ -81,24 +81,18 @@ def episode_frames(
     rewards = np.asarray(trajectory_one.reward, np.float64)
     n, m = config.num_customers, config.num_vehicles
     frames = []
-    for i, leg in enumerate(legs):
+    last = {}  # vehicle -> its latest leg so far
+    visited = {}  # customer node -> the outcome of the visit decided so far
+    for leg in legs:
         t = leg.depart
-        done = legs[:i]  # the decisions before this one
         xy = np.repeat(node_xy[:1], m, axis=0)
-        for v in range(m):
-            mine = [g for g in done if g.vehicle == v]
-            if not mine:
-                continue
-            g = mine[-1]
+        for v, g in last.items():
             if t >= g.arrival or g.arrival <= g.depart:
                 xy[v] = node_xy[g.to_node]
             else:  # on its way
                 f = (t - g.depart) / (g.arrival - g.depart)
                 xy[v] = node_xy[g.from_node] + f * (node_xy[g.to_node] - node_xy[g.from_node])
         states = []
-        visited = {
-            g.to_node: g.outcome for g in done if g.outcome in (OUTCOME_SERVED, OUTCOME_LATE)
-        }
         for j in range(1, n + 1):
             if j in visited:
                 states.append("served" if visited[j] == OUTCOME_SERVED else "late")
@@ -122,6 +116,9 @@ def episode_frames(
                 reward=float(initial_reward + rewards[:s].sum()),
             )
         )
+        last[leg.vehicle] = leg  # this decision counts from the next frame on
+        if leg.outcome in (OUTCOME_SERVED, OUTCOME_LATE):
+            visited[leg.to_node] = leg.outcome
     return frames
 
 

@@ -57,7 +57,12 @@ def entry_kernels(hlo_text: str) -> tuple[int, int]:
 
 def program_cost(fn, *args) -> ProgramCost:
     """The `ProgramCost` of one call of `jit(fn)(*args)`, from the compiled program."""
-    compiled = jax.jit(fn).lower(*args).compile()
+    return compiled_cost(jax.jit(fn).lower(*args).compile())
+
+
+def compiled_cost(compiled) -> ProgramCost:
+    """The `ProgramCost` of one call of an already compiled program (`jit(f).lower(...)
+    .compile()`)."""
     analysis = compiled.cost_analysis()
     if isinstance(analysis, (list, tuple)):  # older jax: one dict per device program
         analysis = analysis[0]
