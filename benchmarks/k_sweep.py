@@ -9,7 +9,10 @@ instances, its time per instance stated). The matmul peak of the same run is the
 of the absolute figures (the host's speed drifts between days).
 
     python benchmarks/k_sweep.py [--run cpu-macopo-k2] [--instances 1000] [--sizes 50 100]
-        [--hindsight-time 0.2 --hindsight-instances 50] [--out DIR]
+        [--hindsight-time 0.2 --hindsight-instances 50] [--out DIR] [SweepConfig fields]
+
+The sweep's settings are `jaxvrp.SweepConfig`'s, as options generated from its fields
+(those of `jaxvrp evaluate`).
 
 Writes k_sweep.json and k_sweep.md (under results/ by default).
 """
@@ -27,50 +30,43 @@ from common import RESULTS, machine_info, markdown_table, matmul_peak, write_res
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    from jaxvrp.cli import add_sweep_options, sweep_config_from_args
+
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        epilog="Every SweepConfig field is an option, as in `jaxvrp evaluate`.",
+    )
     p.add_argument("--run", default="cpu-macopo-k2", help="run directory or shipped name")
-    p.add_argument("--expert", default=None, help="FO expert (default: the run's own)")
-    p.add_argument("--instances", type=int, default=1000)
-    p.add_argument("--sizes", type=int, nargs="+", default=[50, 100])
-    p.add_argument("--seed", type=int, default=12345)
     p.add_argument("--hindsight-time", type=float, default=0.2, help="s per instance; 0 = skip")
     p.add_argument("--hindsight-instances", type=int, default=50)
-    p.add_argument(
-        "--num-devices",
-        type=int,
-        default=1,
-        help="devices the instances are split over (on CPU the host is split into this many)",
-    )
-    p.add_argument("--no-baselines", action="store_true", help="the policy and the expert only")
     p.add_argument("--out", type=Path, default=RESULTS)
+    fields = add_sweep_options(p)
     args = p.parse_args()
+    config = sweep_config_from_args(args, fields)
 
     import jax
 
     from jaxvrp.parallel import split_cpu_devices
 
-    split_cpu_devices(args.num_devices)
+    split_cpu_devices(config.num_devices)
 
-    from jaxvrp.eval.sweep import default_expert, fixed_instances, k_sweep
+    from jaxvrp.eval import default_expert, fixed_instances, k_sweep
     from jaxvrp.train.checkpoint import read_config, run_path
 
+    expert = config.expert or default_expert(args.run)
+    config = dataclasses.replace(config, expert=expert)
     peak_before = matmul_peak()
-    expert = args.expert or default_expert(args.run)
     t0 = time.perf_counter()
-    result = k_sweep(
-        [args.run], sizes=args.sizes, num_instances=args.instances, seed=args.seed,
-        expert=expert, progress=True, num_devices=args.num_devices,
-        baselines=not args.no_baselines,
-    )  # fmt: skip
+    result = k_sweep([args.run], config)
     sweep_s = time.perf_counter() - t0
     hindsight = []
     if args.hindsight_time > 0:
         from jaxvrp.eval.hindsight import hindsight_reference
 
         base = read_config(run_path(args.run)).env
-        for n in args.sizes:
+        for n in config.sizes:
             cfg = dataclasses.replace(base, num_customers=n, max_k1=None, max_k2=None)
-            inst = fixed_instances(cfg, args.hindsight_instances, args.seed)
+            inst = fixed_instances(cfg, args.hindsight_instances, config.seed)
             t = time.perf_counter()
             hs = hindsight_reference(cfg, inst, args.hindsight_time, progress=False)
             hindsight.append({
@@ -102,15 +98,15 @@ def main() -> None:
         f"# k-sweep timing: {args.run} (expert {expert})",
         "",
         f"{facts['cpu']}, {facts['cpu_count']} cores, {facts['backend']} "
-        f"({len(facts['devices'])} device(s), the instances split over {args.num_devices}; "
+        f"({len(facts['devices'])} device(s), the instances split over {config.num_devices}; "
         f"XLA_FLAGS {facts['xla_flags'] or 'none'}); jax {facts['jax']}. "
         f"Matmul peak in this run: {peak_before:.1f} / {peak_after:.1f} GFLOP/s (before / "
         "after).",
         "",
         "Whole sweep (policy with the expert watching for TV, the expert"
-        + ("" if args.no_baselines else ", the heuristics")
+        + ("" if not config.baselines else ", the heuristics")
         + f"; "
-        f"sizes {args.sizes}, {args.instances} instances): {sweep_s:.1f} s. "
+        f"sizes {config.sizes}, {config.instances} instances): {sweep_s:.1f} s. "
         f"The policy and the expert alone (compile + run, all sizes): {policy_total:.1f} s "
         f"(target: under 300 s).",
         "",
@@ -125,12 +121,13 @@ def main() -> None:
                                   for h in hindsight])]  # fmt: skip
     text = "\n".join(lines)
     payload = {
-        "machine": facts, "run": args.run, "expert": expert, "sizes": args.sizes,
-        "instances": args.instances, "seed": args.seed, "sweep_s": sweep_s,
+        "machine": facts, "run": args.run, "expert": expert, "sizes": config.sizes,
+        "instances": config.instances, "seed": config.seed, "sweep_s": sweep_s,
         "policy_and_expert_s": policy_total, "by_set": by_set, "timings": result.timings,
         "hindsight": hindsight, "matmul_gflops": [peak_before, peak_after],
         "devices": jax.local_device_count(),
-        "num_devices": args.num_devices,
+        "config": dataclasses.asdict(config),
+        "num_devices": config.num_devices,
     }  # fmt: skip
     path = write_results("k_sweep", payload, text, args.out)
     print(text)

@@ -30,7 +30,7 @@ import numpy as np
 from jaxvrp import VRPTW, EnvConfig
 from jaxvrp.env.heuristics import make_earliest_due_feasible
 from jaxvrp.env.rollout import rollout
-from jaxvrp.eval.sweep import fixed_instances, load_for
+from jaxvrp.eval import fixed_instances, load_for
 from jaxvrp.policy.model import ModelPolicy
 
 

@@ -23,7 +23,7 @@ from jaxvrp.env.padding import pad_instance
 from jaxvrp.env.rollout import Policy, Trajectory, batch_reset, rollout
 from jaxvrp.env.types import Instance, Observation, State, TimeStep
 from jaxvrp.env.validation import validate_instance
-from jaxvrp.eval import k_sweep
+from jaxvrp.eval import SweepConfig, k_sweep
 from jaxvrp.policy.config import ModelConfig
 from jaxvrp.policy.model import (
     ModelPolicy,
@@ -74,6 +74,7 @@ __all__ = [
     "Policy",
     "PolicyModel",
     "State",
+    "SweepConfig",
     "TimeStep",
     "TrainConfig",
     "Trajectory",

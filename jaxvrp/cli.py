@@ -259,6 +259,48 @@ def _train(args) -> int:
     return 0
 
 
+def _view(text: str) -> tuple[int, int]:
+    """A K1:K2 view."""
+    try:
+        k1, k2 = (int(x) for x in text.split(":"))
+    except ValueError:
+        raise ValueError(f"views are K1:K2 pairs of ints; got {text!r}") from None
+    return k1, k2
+
+
+def add_sweep_options(parser) -> dict[str, tuple[str, object]]:
+    """One option per `SweepConfig` field, its help and default the field's own; a bool
+    that is on by default is turned off by `--no-NAME`. Returns {dest: (field, converter)}."""
+    from jaxvrp.eval.config import SweepConfig
+
+    hints = typing.get_type_hints(SweepConfig)
+    group = parser.add_argument_group("SweepConfig fields")
+    out = {}
+    for f in dataclasses.fields(SweepConfig):
+        flag = f.metadata.get("flag") or "--" + f.name.replace("_", "-")
+        dest = "sweep__" + f.name
+        text = f.metadata["help"]
+        if f.default is not None and "default" not in text:
+            shown = " ".join(map(str, f.default)) if isinstance(f.default, tuple) else f.default
+            text += f" (default: {shown})"
+        if hints[f.name] is bool and f.default is True:
+            flag = "--no-" + f.name.replace("_", "-")
+            group.add_argument(flag, dest=dest, action="store_const", const=False,
+                               help=f"turn {f.name} off: {f.metadata['help']}")  # fmt: skip
+            out[dest] = (f.name, lambda v: v)
+            continue
+        if f.name == "views":
+            kwargs = {"nargs": "+", "metavar": "K1:K2"}
+            convert = lambda values: tuple(_view(v) for v in values)  # noqa: E731
+        else:
+            kwargs, convert = _parser_for(hints[f.name])
+        if f.metadata.get("metavar"):
+            kwargs["metavar"] = f.metadata["metavar"]
+        group.add_argument(flag, dest=dest, default=None, help=text, **kwargs)
+        out[dest] = (f.name, convert)
+    return out
+
+
 def _evaluate_parser(sub):
     p = sub.add_parser(
         "evaluate",
@@ -267,122 +309,25 @@ def _evaluate_parser(sub):
         "names) on a fixed set of instances for every view of the grid (k1 = 1..M-1 at "
         "k2 = N; k2 up to N at k1 = M-1), with the FO expert, the heuristics and "
         "optionally the PyVRP hindsight reference on the same instances. Writes "
-        "sweep.json, sweep.csv, sweep.md and the plots (Figs. 4 and 5, TV distance).",
+        "sweep.json, sweep.csv, sweep.md and the plots (Figs. 4 and 5, TV distance). "
+        "Every field of SweepConfig is an option.",
     )
     p.add_argument("runs", nargs="+", help="run directories or shipped policy names")
     p.add_argument(
-        "--out", type=Path, default=Path("evaluation"), help="output folder (default: evaluation)"
-    )
-    p.add_argument(
-        "--instances", type=int, default=1000, help="instances per problem size (default: 1000)"
-    )
-    p.add_argument(
-        "--seed", type=int, default=12345, help="of the fixed instance set (default: 12345)"
-    )
-    p.add_argument(
-        "--sizes",
-        type=int,
-        nargs="+",
-        default=[50, 100],
-        metavar="N",
-        help="customers per instance (default: 50 100)",
-    )
-    p.add_argument(
-        "--k2",
-        type=int,
-        nargs="+",
-        metavar="K2",
-        help="the k2 grid (default: ten values evenly spaced up to N); values "
-        "above a size's N are left out for that size",
-    )
-    p.add_argument(
-        "--expert",
-        help="FO expert run (default: the one the first run was "
-        "trained against, or the run itself for an expert run)",
-    )
-    p.add_argument(
-        "--samples",
-        type=int,
-        default=1,
-        help="1 = greedy decoding; S > 1 = the best of S sampled episodes on the instance's own "
-        "realised speeds: a choice made with hindsight, not an online decoding (labelled "
-        "'best of S (hindsight)' in every output)",
-    )
-    p.add_argument("--no-baselines", action="store_true", help="skip the heuristics")
-    p.add_argument(
-        "--hindsight",
-        type=float,
-        nargs="+",
-        metavar="SECONDS",
-        help="add the PyVRP hindsight reference, SECONDS per instance (one value, or one "
-        "per size); kept in --out and reused by a rerun (needs the hindsight extra)",
-    )
-    p.add_argument(
-        "--rolling-horizon",
-        type=float,
-        metavar="SECONDS",
-        help="add the rolling-horizon baseline (PyVRP re-plans at every decision, SECONDS "
-        "each) at the full view and at each --rolling-k2; kept in --out and reused by a "
-        "rerun (needs the hindsight extra)",
-    )
-    p.add_argument(
-        "--rolling-k2",
-        type=int,
-        nargs="+",
-        default=[20],
-        metavar="K2",
-        help="PO views of the rolling-horizon baseline, k1 = M-1 (default: 20)",
-    )
-    p.add_argument(
-        "--rolling-iterations",
-        type=int,
-        help="also stop each re-plan after this many PyVRP iterations (reproducible runs)",
-    )
-    p.add_argument(
-        "--workers", type=int, default=1, help="processes for the PyVRP solves (hindsight, rolling)"
-    )
-    p.add_argument(
-        "--file",
+        "--out",
         type=Path,
-        nargs="+",
-        metavar="PATH",
-        help="Solomon or VRPLIB files to sweep instead of generated instances (one set "
-        "each; --sizes and --instances do not apply)",
+        default=Path("evaluation"),
+        help="output folder, which also keeps the PyVRP solves for a rerun (default: evaluation)",
     )
-    p.add_argument(
-        "--vehicles",
-        type=int,
-        nargs="+",
-        metavar="M",
-        help="fleet size M, one value or one per size (default: the first run's training "
-        "fleet; 10 for --file)",
-    )
-    p.add_argument(
-        "--views",
-        nargs="+",
-        metavar="K1:K2",
-        help="evaluate these views instead of the grid (k1 clipped to M-1, k2 to N per "
-        "size): for large sizes, where the grid has M-1 views on its k1 axis",
-    )
-    p.add_argument("--speed-std", type=float, default=0.0, help="travel noise for --file")
-    p.add_argument(
-        "--buffers",
-        type=int,
-        nargs=2,
-        metavar=("N", "M"),
-        help="pad every set into buffers of N customers and M vehicles: one compiled program "
-        "per method for all sizes (files: one per horizon, which is part of the config; "
-        "the same results)",
-    )
-    p.add_argument("--label", nargs="+", help="names of the runs in tables and plots")
-    p.add_argument(
-        "--num-devices",
-        type=int,
-        default=1,
-        help="local devices the instances are split over (the same results; default 1)",
-    )
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.set_defaults(handler=_evaluate)
+    p.set_defaults(handler=_evaluate, fields=add_sweep_options(p))
+
+
+def sweep_config_from_args(args, fields=None):
+    """The `SweepConfig` the parsed options of `add_sweep_options` (`fields`, default
+    `args.fields`) describe; `ValueError` naming the field of a bad value."""
+    from jaxvrp.eval.config import SweepConfig
+
+    return SweepConfig(**_collect(args, args.fields if fields is None else fields))
 
 
 def _evaluate(args) -> int:
@@ -390,128 +335,37 @@ def _evaluate(args) -> int:
 
     import jax
 
+    from jaxvrp.eval.protocol import k_sweep
     from jaxvrp.eval.report import markdown_table, write_sweep
-    from jaxvrp.eval.sweep import default_expert, file_sweep, k_sweep
+    from jaxvrp.eval.runs import default_expert
 
-    for name, value, lo in (
-        ("--instances", args.instances, 1),
-        ("--samples", args.samples, 1),
-        ("--workers", args.workers, 1),
-        ("--vehicles", 1 if args.vehicles is None else min(args.vehicles), 1),
-        ("--num-devices", args.num_devices, 1),
-    ):
-        if value < lo:
-            raise ValueError(f"{name} must be >= {lo}; got {value}")
-    if args.num_devices > 1:
+    config = sweep_config_from_args(args)
+    if config.num_devices > 1:
         from jaxvrp.parallel import check_device_count, split_cpu_devices
 
-        split_cpu_devices(args.num_devices)
-        check_device_count(args.num_devices)
+        split_cpu_devices(config.num_devices)
+        check_device_count(config.num_devices)
     if args.out.exists() and not args.out.is_dir():
         raise ValueError(f"--out {args.out} is a file, not a folder")
-    views = None
-    if args.views is not None:
-        try:
-            views = [tuple(int(x) for x in v.split(":")) for v in args.views]
-        except ValueError:
-            views = []
-        if not views or any(len(v) != 2 or v[0] < 0 or v[1] < 1 for v in views):
-            raise ValueError(f"--views takes K1:K2 pairs with K1 >= 0, K2 >= 1; got {args.views}")
-    fleets = None
-    if args.vehicles is not None:
-        if args.file and len(args.vehicles) != 1:
-            raise ValueError("--vehicles takes one value with --file")
-        if len(args.vehicles) == 1:
-            fleets = {n: args.vehicles[0] for n in args.sizes}
-        elif len(args.vehicles) == len(args.sizes):
-            fleets = dict(zip(args.sizes, args.vehicles, strict=True))
-        else:
-            raise ValueError(
-                f"--vehicles takes one value or one per size ({len(args.sizes)}); "
-                f"got {len(args.vehicles)}"
-            )
-    if args.speed_std != 0.0 and not args.file:
-        raise ValueError("--speed-std is for --file (generated instances draw their own speeds)")
-    limits = None
-    if args.hindsight is not None:
-        if not all(t > 0 for t in args.hindsight):
-            raise ValueError(f"--hindsight must be > 0 seconds; got {args.hindsight}")
-        if args.file and len(args.hindsight) != 1:
-            raise ValueError("--hindsight takes one value with --file")
-        if len(args.hindsight) == 1:
-            limits = {n: args.hindsight[0] for n in args.sizes}
-        elif len(args.hindsight) == len(args.sizes):
-            limits = dict(zip(args.sizes, args.hindsight, strict=True))
-        else:
-            raise ValueError(
-                f"--hindsight takes one value or one per size ({len(args.sizes)}); "
-                f"got {len(args.hindsight)}"
-            )
-    if args.rolling_horizon is not None and not args.rolling_horizon > 0:
-        raise ValueError(f"--rolling-horizon must be > 0 seconds; got {args.rolling_horizon}")
-    if args.rolling_iterations is not None and args.rolling_iterations < 1:
-        raise ValueError(f"--rolling-iterations must be >= 1; got {args.rolling_iterations}")
-    if any(k < 1 for k in args.rolling_k2):
-        raise ValueError(f"--rolling-k2 values must be >= 1; got {args.rolling_k2}")
-    if args.rolling_horizon is not None and args.num_devices > 1:
-        raise ValueError("--rolling-horizon runs on one device (--num-devices 1)")
-    if args.hindsight is not None or args.rolling_horizon is not None:
+    if config.hindsight is not None or config.rolling_horizon is not None:
         try:
             import pyvrp  # noqa: F401
         except ImportError:
-            what = "--hindsight" if args.hindsight is not None else "--rolling-horizon"
+            what = "hindsight" if config.hindsight is not None else "rolling_horizon"
             raise ValueError(f"{what} needs PyVRP: pip install 'jaxvrp[hindsight]'") from None
-    labels = args.label or [str(r) for r in args.runs]
-    if len(labels) != len(args.runs):
-        raise ValueError(f"--label needs one name per run ({len(args.runs)}); got {len(labels)}")
-    expert = args.expert if args.expert is not None else default_expert(args.runs[0])
-    if expert is None:
-        print("no FO expert found for the first run (--expert): no ratios, no TV distance")
+    if config.expert is None:
+        expert = default_expert(args.runs[0])
+        if expert is None:
+            print("no FO expert found for the first run (--expert): no ratios, no TV distance")
+        config = dataclasses.replace(config, expert=expert)
     t0 = time.perf_counter()
-    common = dict(
-        seed=args.seed, expert=expert, samples=args.samples, baselines=not args.no_baselines,
-        hindsight_workers=args.workers, hindsight_cache=args.out, labels=labels,
-        progress=not args.no_progress, num_devices=args.num_devices,
-        rolling_time=args.rolling_horizon, rolling_k2=tuple(args.rolling_k2),
-        rolling_iterations=args.rolling_iterations,
-        buffers=None if args.buffers is None else tuple(args.buffers),
-    )  # fmt: skip
-    if args.file:
-        result = file_sweep(
-            args.runs, args.file, args.vehicles[0] if args.vehicles else 10,
-            speed_std=args.speed_std,
-            k2_values=args.k2, hindsight_time=None if limits is None else args.hindsight[0],
-            views=views, **common,
-        )  # fmt: skip
-    else:
-        k2_values = None
-        if args.k2 is not None:
-            k2_values = {n: [k for k in args.k2 if k <= n] for n in args.sizes}
-        result = k_sweep(
-            args.runs, sizes=args.sizes, num_instances=args.instances, k2_values=k2_values,
-            hindsight_time=limits, vehicles=fleets, views=views, **common,
-        )  # fmt: skip
+    result = k_sweep(args.runs, config, cache_dir=args.out)
     settings = {
         "runs": [str(r) for r in args.runs],
-        "labels": labels,
-        "expert": expert,
-        "instances": None if args.file else args.instances,
-        "seed": args.seed,
-        "sizes": None if args.file else args.sizes,
-        "k2": args.k2,
-        "samples": args.samples,
-        "baselines": not args.no_baselines,
-        "hindsight_s": args.hindsight,
-        "rolling_horizon_s": args.rolling_horizon,
-        "rolling_k2": args.rolling_k2 if args.rolling_horizon is not None else None,
-        "rolling_iterations": args.rolling_iterations,
-        "buffers": args.buffers,
-        "files": [str(f) for f in args.file or []],
-        "vehicles": args.vehicles,
-        "views": args.views,
-        "speed_std": args.speed_std if args.file else None,
+        **{
+            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()
+        },
         "device": f"{jax.devices()[0].platform} x{jax.local_device_count()}",
-        "num_devices": args.num_devices,
         "seconds": time.perf_counter() - t0,
     }
     paths = write_sweep(result, args.out, settings)
@@ -613,7 +467,7 @@ def _render(args) -> int:
     if heuristic:
         policy, carry_of = heuristic_policies(config)[args.policy], (lambda s: None)
     else:
-        from jaxvrp.eval.sweep import load_for
+        from jaxvrp.eval.runs import load_for
         from jaxvrp.policy.model import ModelPolicy
 
         loaded = load_for(args.policy, config)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from shipped import ship, write_figures
 
-from jaxvrp.eval.sweep import EXPERT
+from jaxvrp.eval import EXPERT
 from jaxvrp.train.checkpoint import SHIPPED
 
 NAMES = {"cpu-macopo-k1": "macopo-k1", "cpu-mapg-k1": "mapg-k1",

@@ -15,7 +15,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from jaxvrp.eval.sweep import View, fixed_instances, load_for, sweep_instances
+from jaxvrp.eval import View, fixed_instances, load_for, sweep_instances
 from jaxvrp.train.checkpoint import (
     CHECKPOINTS,
     CONFIG_FILE,

@@ -9,7 +9,7 @@ import pytest
 from test_instance_files import SOLOMON
 
 from jaxvrp.cli import main
-from jaxvrp.eval.sweep import EXPERT
+from jaxvrp.eval import EXPERT
 
 
 def test_cli_reports_bad_values_before_any_compute(tmp_path, capsys):
@@ -69,11 +69,11 @@ def test_cli_evaluates_a_file_with_baselines_and_hindsight(tmp_path, capsys):
     assert views == {(1, 1), (1, 3)}
     # bad values stop before any compute, with the option named
     assert main(["evaluate", "cpu-expert", "--instances", "0"]) == 2
-    assert "--instances must be >= 1" in capsys.readouterr().err
+    assert "instances must be an int >= 1" in capsys.readouterr().err
     assert main(["evaluate", "no-such-run", "--out", str(out)]) == 2
     assert "no-such-run" in capsys.readouterr().err
     assert main(["evaluate", "cpu-expert", "--speed-std", "0.2", "--out", str(out)]) == 2
-    assert "--speed-std is for --file" in capsys.readouterr().err
+    assert "speed_std is for files" in capsys.readouterr().err
     assert main(["evaluate", "cpu-expert", "--out", str(path)]) == 2  # a file, not a folder
     assert "is a file" in capsys.readouterr().err
     twice = ["evaluate", "cpu-expert", "cpu-expert", "--label", "a", "a", "--out", str(out)]

@@ -22,9 +22,7 @@ from conftest import TINY_CONFIG
 
 from jaxvrp import EXPIRED, SERVED, VRPTW, EnvConfig, heuristic_policies, rollout
 from jaxvrp.env.reference import ReferenceEnv
-from jaxvrp.eval.hindsight import RoutePolicy, replay, routes_array
-from jaxvrp.eval.stats import mean_ci
-from jaxvrp.eval.sweep import (
+from jaxvrp.eval import (
     EXPERT,
     fixed_instances,
     k_grid,
@@ -33,6 +31,8 @@ from jaxvrp.eval.sweep import (
     sweep_instances,
     tv_distance,
 )
+from jaxvrp.eval.hindsight import RoutePolicy, replay, routes_array
+from jaxvrp.eval.stats import mean_ci
 
 SMALL = EnvConfig(num_customers=8, num_vehicles=3)
 NUM = 12
@@ -284,8 +284,8 @@ def test_stage2_takes_a_shipped_expert_by_name():
 
 
 def test_best_of_s_is_labelled_as_a_choice_made_with_hindsight(tmp_path):
+    from jaxvrp.eval import decoding_label
     from jaxvrp.eval.report import markdown_table, method_name, plot_sweep
-    from jaxvrp.eval.sweep import decoding_label
 
     assert decoding_label("policy", 1) == "greedy"
     assert decoding_label("policy", 8) == decoding_label("expert", 8) == "best of 8 (hindsight)"
@@ -318,7 +318,7 @@ def test_best_of_s_is_labelled_as_a_choice_made_with_hindsight(tmp_path):
 
 
 def test_best_of_s_samples_keeps_each_instances_best_episode():
-    from jaxvrp.eval.sweep import make_evaluator
+    from jaxvrp.eval import make_evaluator
 
     env = VRPTW(SMALL)
     instances = fixed_instances(SMALL, 6, SEED)
@@ -337,3 +337,65 @@ def test_best_of_s_samples_keeps_each_instances_best_episode():
     np.testing.assert_array_equal(best["decisions"], sum(r["decisions"] for r in runs))
     with pytest.raises(ValueError, match="samples must be an int >= 1"):
         make_evaluator(env, lambda _: policy, samples=0)
+
+
+def test_sweep_config_names_the_field_of_every_bad_value():
+    from jaxvrp.eval import SweepConfig
+
+    config = SweepConfig(sizes=[20, 50], vehicles=[3, 5], views=[[1, 2]], files=None)
+    assert config.sizes == (20, 50) and config.views == ((1, 2),)  # lists stored as tuples
+    assert (config.fleet(0, 9), config.fleet(1, 9), SweepConfig().fleet(1, 9)) == (3, 5, 9)
+    assert SweepConfig(k2=(5, 30, 10)).k2_for(20) == [5, 10]
+    assert SweepConfig(hindsight=(0.5,)).hindsight_time(1) == 0.5
+    hash(config)
+    for kwargs, field in [
+        ({"instances": 0}, "instances"),
+        ({"instances": 2.5}, "instances"),
+        ({"samples": True}, "samples"),
+        ({"sizes": ()}, "sizes"),
+        ({"sizes": (0,)}, "sizes"),
+        ({"sizes": 50}, "sizes"),
+        ({"vehicles": (3, 4, 5)}, "vehicles"),  # one value or one per size (two)
+        ({"k2": (0,)}, "k2"),
+        ({"views": ((1,),)}, "views"),
+        ({"views": ((-1, 2),)}, "views"),
+        ({"hindsight": (0.0,)}, "hindsight"),
+        ({"hindsight": (float("nan"),)}, "hindsight"),
+        ({"rolling_horizon": -1.0}, "rolling_horizon"),
+        ({"rolling_horizon": 1.0, "num_devices": 2}, "rolling_horizon"),
+        ({"rolling_iterations": 0}, "rolling_iterations"),
+        ({"rolling_k2": (0,)}, "rolling_k2"),
+        ({"workers": 0}, "workers"),
+        ({"buffers": (50,)}, "buffers"),
+        ({"speed_std": 0.2}, "speed_std"),  # generated instances draw their own speeds
+        ({"speed_std": -0.1, "files": ("a.txt",)}, "speed_std"),
+        ({"files": ()}, "files"),
+        ({"files": ("a.txt",), "vehicles": (2, 3)}, "vehicles"),
+        ({"labels": ("a", "a")}, "labels"),
+    ]:
+        with pytest.raises(ValueError, match=field):
+            SweepConfig(**kwargs)
+
+
+def test_jaxvrp_evaluate_has_one_option_per_sweep_config_field():
+    import dataclasses
+
+    from jaxvrp.cli import build_parser, sweep_config_from_args
+    from jaxvrp.eval import SweepConfig
+
+    parser = build_parser()
+    args = parser.parse_args(["evaluate", "run"])
+    assert sweep_config_from_args(args) == SweepConfig()  # no option: every default
+    dests = {dest.removeprefix("sweep__") for dest in args.fields}
+    assert dests == {f.name for f in dataclasses.fields(SweepConfig)}
+    argv = ["evaluate", "run", "--sizes", "20", "30", "--vehicles", "4", "--views", "1:2", "3:20"]
+    argv += ["--file", "x.txt", "--speed-std", "0.1", "--no-baselines", "--hindsight", "0.5"]
+    argv += ["--label", "mine", "--buffers", "40", "8", "--rolling-iterations", "3"]
+    config = sweep_config_from_args(parser.parse_args(argv))
+    assert config == SweepConfig(
+        sizes=(20, 30), vehicles=(4,), views=((1, 2), (3, 20)), files=("x.txt",),
+        speed_std=0.1, baselines=False, hindsight=(0.5,), labels=("mine",),
+        buffers=(40, 8), rolling_iterations=3,
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="views"):
+        sweep_config_from_args(parser.parse_args(["evaluate", "run", "--views", "1-2"]))

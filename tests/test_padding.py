@@ -19,7 +19,7 @@ import pytest
 from jaxvrp import ABSENT, VRPTW, EnvConfig, batch_reset, pad_instance, random_policy, rollout
 from jaxvrp.env.reference import ReferenceEnv
 from jaxvrp.env.rollout import episode_outcomes
-from jaxvrp.eval.sweep import View, sweep_instances
+from jaxvrp.eval import View, sweep_instances
 
 SMALL = EnvConfig(num_customers=9, num_vehicles=3, dynamic_ratio=0.5, speed_factors=(0.6, 1.0, 1.5))
 BIG = EnvConfig(num_customers=14, num_vehicles=5, dynamic_ratio=0.5)  # the buffers

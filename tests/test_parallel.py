@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from jaxvrp import VRPTW, EnvConfig, ModelConfig, PolicyModel, load_policy, parallel
-from jaxvrp.eval.sweep import LoadedPolicy, fixed_instances, k_grid, sweep_instances
+from jaxvrp.eval import LoadedPolicy, fixed_instances, k_grid, sweep_instances
 from jaxvrp.train import TrainConfig, make_train, read_metrics
 from jaxvrp.train import checkpoint as ckpt
 from jaxvrp.train.stages import Stage

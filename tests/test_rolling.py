@@ -16,8 +16,8 @@ from conftest import make_instance
 
 from jaxvrp import VRPTW, EnvConfig, batch_reset, make_nearest_feasible, rollout
 from jaxvrp.env.rollout import episode_outcomes
+from jaxvrp.eval import ROLLING, View, sweep_instances
 from jaxvrp.eval.rolling import RollingHorizonPolicy, replan_stats, reset_replan_stats
-from jaxvrp.eval.sweep import ROLLING, View, sweep_instances
 
 # One vehicle at the depot (50, 50). Customer 1 is near (10 km) but opens only at 100;
 # customer 2 is 30 km away and due at 40. Both are served only by going to 2 first

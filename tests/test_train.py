@@ -38,7 +38,7 @@ from jaxvrp import (
     rollout,
 )
 from jaxvrp.cli import build_parser, config_from_args, main
-from jaxvrp.train import TrainConfig, make_train, read_metrics
+from jaxvrp.train import TrainConfig, load_run, make_train, read_metrics
 from jaxvrp.train import checkpoint as ckpt
 from jaxvrp.train.plots import plot_runs
 from jaxvrp.train.stages import Stage
@@ -157,9 +157,8 @@ def test_stage1_raises_the_greedy_reward_above_its_start_and_the_random_policy(
 def test_stage2_macopo_brings_the_policy_closer_to_the_expert(macopo_run):
     out, config = macopo_run
     # Its greedy PO policy (k2 = 4 of 10 customers) beats random actions on the same view.
-    env_config, params, _ = load_policy(out)
-    env = VRPTW(env_config)
-    model = PolicyModel.create(config.model, env_config)
+    run = load_run(out)
+    env, model, params = VRPTW(run.env_config), run.model, run.params
     states, timesteps = batch_reset(env, jax.random.key(98), 256, M - 1, 4)
 
     @jax.jit

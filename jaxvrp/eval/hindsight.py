@@ -49,6 +49,7 @@ from jaxvrp.env.config import EnvConfig
 from jaxvrp.env.constants import HIDDEN, PENDING, SERVED
 from jaxvrp.env.dynamics import VRPTW
 from jaxvrp.env.types import Instance
+from jaxvrp.eval.evaluator import make_evaluator
 
 SCALE = 100  # PyVRP time units per minute
 PRIZE_SCALE = 10**6
@@ -172,8 +173,6 @@ def replay(config: EnvConfig, instances: Instance, routes: np.ndarray) -> dict[s
     """Scores routes [I, M, N+1] on `instances` [I] in the environment (full view):
     per-instance reward, served, late, expired, and invalid (actions outside the mask,
     0 on a valid plan)."""
-    from jaxvrp.eval.sweep import make_evaluator
-
     env = VRPTW(dataclasses.replace(config, max_k1=None, max_k2=None))
     num = int(instances.ready.shape[0])
     k1 = jnp.full((num,), config.num_vehicles - 1, jnp.int32)

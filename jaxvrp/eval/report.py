@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxvrp.eval.sweep import EXPERT, HINDSIGHT, SweepResult, set_tag
+from jaxvrp.eval.results import EXPERT, HINDSIGHT, SweepResult, set_tag
 
 COLUMNS = (
     "set", "N", "M", "method", "kind", "decoding", "axis", "k1", "k2", "mean", "ci95", "served",

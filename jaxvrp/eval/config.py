@@ -1,0 +1,201 @@
+"""`SweepConfig`: every setting of a k-sweep, in one frozen dataclass.
+
+It drives the Python API (`jaxvrp.k_sweep(runs, SweepConfig(...))`, or its fields as
+keywords), the `jaxvrp evaluate` options (one option per field, generated from the
+fields and their help texts, as `jaxvrp train`'s are from `TrainConfig`) and
+`benchmarks/k_sweep.py`. A bad value raises `ValueError` naming the field and what it
+allows, when the config is made: before anything is loaded or compiled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections.abc import Sequence
+from typing import Any
+
+
+def _field(default: Any, help: str, flag: str | None = None, metavar: str | None = None):
+    """A field with its `jaxvrp evaluate` help text (and its option's name and value's
+    name where they are not the field's own)."""
+    return dataclasses.field(
+        default=default, metadata={"help": help, "flag": flag, "metavar": metavar}
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """Every setting of a k-sweep (SPEC section 6) of trained runs. Sequences may be
+    given as lists; they are stored as tuples (the config is hashable)."""
+
+    # The instances: generated (`sizes` x `instances`, from `seed`) or read from `files`.
+    instances: int = _field(1000, "instances per problem size (generated sets)")
+    seed: int = _field(12345, "seed of the fixed instance sets (and of sampling)")
+    sizes: tuple[int, ...] = _field((50, 100), "customers per instance, one set per size")
+    vehicles: tuple[int, ...] | None = _field(
+        None,
+        "fleet size M, one value or one per size (default: the first run's training "
+        "fleet; 10 for files)",
+    )
+    files: tuple[str, ...] | None = _field(
+        None,
+        "Solomon or VRPLIB files to sweep instead of generated instances (one set each; "
+        "sizes and instances do not apply)",
+        flag="--file",
+        metavar="PATH",
+    )
+    speed_std: float = _field(0.0, "travel-speed noise of the files' instances (files only)")
+    # The views.
+    k2: tuple[int, ...] | None = _field(
+        None,
+        "the k2 grid (default: ten values evenly spaced up to N); values above a set's N "
+        "are left out for that set",
+    )
+    views: tuple[tuple[int, int], ...] | None = _field(
+        None,
+        "these K1:K2 views instead of the grid (k1 clipped to M-1, k2 to N per set): for "
+        "large sizes, where the grid has M-1 views on its k1 axis",
+    )
+    # The methods.
+    expert: str | None = _field(
+        None,
+        "FO expert run (default: the one the first run was trained against, or the run "
+        "itself for an expert run)",
+        metavar="RUN",
+    )
+    labels: tuple[str, ...] | None = _field(
+        None,
+        "names of the runs in tables and plots (default: as given)",
+        flag="--label",
+        metavar="NAME",
+    )
+    samples: int = _field(
+        1,
+        "1 = greedy decoding; S > 1 = the best of S sampled episodes on the instance's own "
+        "realised speeds: a choice made with hindsight, not an online decoding (labelled "
+        "'best of S (hindsight)' in every output)",
+    )
+    baselines: bool = _field(True, "the heuristics (random, nearest, earliest due)")
+    hindsight: tuple[float, ...] | None = _field(
+        None,
+        "the PyVRP hindsight reference, seconds per instance (one value, or one per size; "
+        "needs the hindsight extra)",
+        metavar="SECONDS",
+    )
+    rolling_horizon: float | None = _field(
+        None,
+        "the rolling-horizon baseline: PyVRP re-plans at every decision, seconds each, at "
+        "the full view and at each rolling_k2 (needs the hindsight extra)",
+        metavar="SECONDS",
+    )
+    rolling_k2: tuple[int, ...] = _field((20,), "PO views k2 of the rolling-horizon baseline")
+    rolling_iterations: int | None = _field(
+        None, "also stop each re-plan after this many PyVRP iterations (reproducible runs)"
+    )
+    workers: int = _field(1, "processes for the PyVRP solves (hindsight, rolling horizon)")
+    # How it runs (the same results whatever these are).
+    buffers: tuple[int, int] | None = _field(
+        None,
+        "pad every set into buffers of N customers and M vehicles: one compiled program "
+        "per method for all sizes (files: one per horizon)",
+    )
+    num_devices: int = _field(1, "local devices the instances are split over")
+    progress: bool = _field(True, "progress bars")
+
+    def __post_init__(self):
+        for name in ("sizes", "vehicles", "files", "k2", "views", "labels", "hindsight",
+                     "rolling_k2", "buffers"):  # fmt: skip
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, tuple):
+                if isinstance(value, (str, bytes, os.PathLike)) or not isinstance(value, Sequence):
+                    raise ValueError(f"{name} must be a sequence; got {value!r}")
+                value = tuple(value)
+            if name == "views" and value is not None:
+                value = tuple(tuple(v) if isinstance(v, Sequence) else v for v in value)
+            if name == "files" and value is not None:
+                value = tuple(str(v) for v in value)
+            object.__setattr__(self, name, value)
+        self._check()
+
+    def _check(self) -> None:
+        def ints(name, lo, value=None, optional=False):
+            value = getattr(self, name) if value is None else value
+            if optional and value is None:
+                return
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= lo):
+                raise ValueError(f"{name} must be an int >= {lo}; got {value!r}")
+
+        def positive(name, value):
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            if not (ok and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a number of seconds > 0; got {value!r}")
+
+        for name in ("instances", "samples", "workers", "num_devices"):
+            ints(name, 1)
+        ints("seed", -(2**63))
+        ints("rolling_iterations", 1, optional=True)
+        if not self.sizes:
+            raise ValueError("sizes must name at least one problem size")
+        for n in self.sizes:
+            ints("sizes", 1, n)
+        for name in ("vehicles", "k2", "rolling_k2"):
+            for v in getattr(self, name) or ():
+                ints(name, 1, v)
+        per_set = 1 if self.files else len(self.sizes)
+        for name in ("vehicles", "hindsight"):
+            value = getattr(self, name)
+            if value is not None and len(value) not in {1, per_set}:
+                what = (
+                    "one value with files"
+                    if self.files
+                    else f"one value or one per size ({per_set})"
+                )
+                raise ValueError(f"{name} takes {what}; got {len(value)}")
+        for t in self.hindsight or ():
+            positive("hindsight", t)
+        if self.rolling_horizon is not None:
+            positive("rolling_horizon", self.rolling_horizon)
+            if self.num_devices > 1:
+                raise ValueError("rolling_horizon runs on one device (num_devices = 1)")
+        if self.views is not None:
+            bad = [v for v in self.views if not (
+                isinstance(v, tuple) and len(v) == 2 and all(isinstance(x, int) for x in v)
+                and v[0] >= 0 and v[1] >= 1)]  # fmt: skip
+            if not self.views or bad:
+                raise ValueError(
+                    f"views must be (k1, k2) pairs with k1 >= 0 and k2 >= 1; got {self.views}"
+                )
+        if self.buffers is not None:
+            if len(self.buffers) != 2:
+                raise ValueError(f"buffers must be (N, M); got {self.buffers}")
+            for v in self.buffers:
+                ints("buffers", 1, v)
+        if self.files is not None and not self.files:
+            raise ValueError("files must name at least one file (or be None)")
+        ok = isinstance(self.speed_std, (int, float)) and math.isfinite(self.speed_std)
+        if not (ok and self.speed_std >= 0.0):
+            raise ValueError(f"speed_std must be a finite number >= 0; got {self.speed_std!r}")
+        if self.speed_std != 0.0 and not self.files:
+            raise ValueError("speed_std is for files (generated instances draw their own speeds)")
+        if self.labels is not None and (
+            len(set(self.labels)) != len(self.labels)
+            or not all(isinstance(x, str) and x for x in self.labels)
+        ):
+            raise ValueError(f"labels must be distinct, non-empty names; got {self.labels}")
+
+    def fleet(self, index: int, default: int) -> int:
+        """The fleet size of the `index`-th set (`default` where `vehicles` is None)."""
+        if self.vehicles is None:
+            return default
+        return self.vehicles[0] if len(self.vehicles) == 1 else self.vehicles[index]
+
+    def hindsight_time(self, index: int) -> float | None:
+        """The hindsight reference's seconds per instance on the `index`-th set."""
+        if self.hindsight is None:
+            return None
+        return self.hindsight[0] if len(self.hindsight) == 1 else self.hindsight[index]
+
+    def k2_for(self, n: int) -> list[int] | None:
+        """The k2 grid of a set of `n` customers (None: the default grid)."""
+        return None if self.k2 is None else [k for k in self.k2 if k <= n]
