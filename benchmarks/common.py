@@ -97,6 +97,13 @@ def matmul_peak(n: int = 2048, repeats: int = 5) -> float:
     return 2 * n**3 / best / 1e9
 
 
+def best_matmul_peak(sizes: list[int], repeats: int = 5) -> dict:
+    """The best `matmul_peak` over square sizes: {gflops, size, by_size {n: gflops}}."""
+    by_size = {n: matmul_peak(n, repeats) for n in sizes}
+    best_n = max(by_size, key=by_size.get)
+    return {"gflops": by_size[best_n], "size": best_n, "by_size": by_size}
+
+
 def _worker(script: str, setup: str, extra_args: list[str], core: str | None = None):
     """(command, environment) of `script --worker SETUP ...` with that setup's XLA flags,
     pinned to the setup's cores (or to `core`)."""

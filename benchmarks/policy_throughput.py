@@ -25,10 +25,10 @@ N=50 customers and M=10 vehicles:
   stage 2 = PO logits + centralized (FO) values in one pass (`critic_observations`),
   plus the frozen expert's FO logits (forward only); stage 1 = logits and values both
   from the FO view, on a second rollout that acts on the FO view.
-  The loss is REINFORCE with the value as baseline plus the squared value error, summed
-  over live decisions / B. `transformer` trains at a smaller batch
-  (`--train-batch-transformer`, default 64): on this 2-core host one stage-2 step of
-  even its small width takes ~100 s at batch 512.
+  The loss is REINFORCE with the value as baseline plus the squared value error, means
+  over live decisions, from the library's losses (`jaxvrp.train.losses`). `transformer`
+  trains at a smaller batch (`--train-batch-transformer`, default 64): on this 2-core
+  host one stage-2 step of even its small width takes ~100 s at batch 512.
 - sampling: `vmap(sample_slot)` against `vmap(jax.random.categorical)` on [B, 51] logits
   with about half the slots masked.
 
@@ -50,7 +50,15 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import SETUPS, machine_info, markdown_table, run_worker, timed, write_results
+from common import (
+    SETUPS,
+    best_matmul_peak,
+    machine_info,
+    markdown_table,
+    run_worker,
+    timed,
+    write_results,
+)
 
 N, M = 50, 10
 K1, PO_K2 = M - 1, 20
@@ -111,22 +119,6 @@ def bench(fn, *args, repeats: int, budget_s: float) -> dict:
         **_cost(compiled),
         "out": out,
     }
-
-
-def matmul_peak(sizes: list[int], repeats: int) -> dict:
-    """Best float32 matmul GFLOP/s of `jit(a @ b)` over square sizes."""
-    import jax
-    import jax.numpy as jnp
-
-    by_size = {}
-    for n in sizes:
-        a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-        b = jax.random.normal(jax.random.key(1), (n, n), jnp.float32)
-        matmul = jax.jit(lambda a, b: a @ b)
-        first, best, _ = timed(matmul, a, b, repeats=repeats)
-        by_size[n] = {"seconds": best, "gflops": 2 * n**3 / best / 1e9}
-    best_n = max(by_size, key=lambda n: by_size[n]["gflops"])
-    return {"gflops": by_size[best_n]["gflops"], "size": best_n, "by_size": by_size}
 
 
 def live_observations(batch: int):
@@ -233,16 +225,16 @@ def forward_rows(variant, width, state, observations, batch, sub, repeats, budge
 
 
 def _pg_loss(logits, values, traj):
-    """REINFORCE with the value as baseline + squared value error, over live decisions / B."""
-    import jax
-    import jax.numpy as jnp
+    """REINFORCE with the value as baseline + the squared value error, over live
+    decisions: the library's losses (`jaxvrp.train.losses`), undiscounted, unnormalised."""
+    from jaxvrp.train import losses
 
-    ret = jnp.cumsum(traj.reward[:, ::-1], axis=1)[:, ::-1]  # reward-to-go
-    slot = traj.info["slot"][..., None]
-    logp = jnp.take_along_axis(jax.nn.log_softmax(logits, axis=-1), slot, axis=-1)[..., 0]
-    adv = ret - values
-    per = -logp * jax.lax.stop_gradient(adv) + adv**2
-    return jnp.sum(jnp.where(traj.valid, per, 0.0)) / traj.valid.shape[0]
+    returns = losses.reward_to_go(traj.reward, traj.valid)
+    adv = losses.advantages(returns, values, traj.valid)
+    log_prob = losses.chosen_log_prob(logits, traj.info["slot"])
+    pg, _ = losses.policy_gradient_loss(log_prob, adv, traj.valid)
+    value, _ = losses.value_loss(values, returns, traj.valid)
+    return pg + value
 
 
 def training_row(variant, width, batch, repeats, budget) -> dict:
@@ -414,7 +406,7 @@ def worker(setup: str, args) -> dict:
     load = HostLoad()
     phases = {}
     _log("matmul peak ...")
-    peak_first = matmul_peak(args.peak_sizes, max(args.repeats, 3))
+    peak_first = best_matmul_peak(args.peak_sizes, max(args.repeats, 3))
     phases["peak_first"] = load.phase()
     _log(f"peak {peak_first['gflops']:.1f} GFLOP/s at n={peak_first['size']}")
 
@@ -444,7 +436,7 @@ def worker(setup: str, args) -> dict:
 
     samp = sampling(args.batch, max(args.repeats, 3))
     phases["sampling"] = load.phase()
-    peak_last = matmul_peak(args.peak_sizes, max(args.repeats, 3))
+    peak_last = best_matmul_peak(args.peak_sizes, max(args.repeats, 3))
     phases["peak_last"] = load.phase()
     peak = max(peak_first, peak_last, key=lambda p: p["gflops"])
     peak = {**peak, "first": peak_first, "last": peak_last}
@@ -490,7 +482,7 @@ def render(results: dict, args) -> str:
     machine, peak = results["machine"], results["peak"]
 
     def sizes(p):
-        return ", ".join(f"n={n}: {v['gflops']:.1f}" for n, v in sorted(p["by_size"].items()))
+        return ", ".join(f"n={n}: {v:.1f}" for n, v in sorted(p["by_size"].items()))
 
     loads = {k: v["other_cores"] for k, v in results["phases"].items()}
     load_text = ", ".join(f"{k} {v:.2f}" for k, v in loads.items() if v is not None)
