@@ -11,7 +11,7 @@ import sys
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # The suite's programs are tiny and compiled once each, so compiling is most of its time.
 # XLA's CPU backend compiles them faster at optimisation level 0 (a third off
-# tests/test_policy.py on a 2-core host) and with its fusion emitters off (the older loop
+# tests/test_model.py on a 2-core host) and with its fusion emitters off (the older loop
 # emitters: two to three times faster again, a training chunk at N = 6 from 16 s to 8 s,
 # and it runs no slower). The rules tested hold with any setting; the benchmarks keep
 # XLA's defaults. Each is set unless XLA_FLAGS already has it; the environment variables

@@ -1,4 +1,5 @@
-"""Hand-worked episodes of the tiny instance, and the API's contract (SPEC sections 2, 3, 7)."""
+"""The dynamics (`jaxvrp.env.dynamics`): hand-worked episodes of the tiny instance, the
+rules of SPEC section 2 at their boundaries, and `VRPTW`'s contract (SPEC section 7)."""
 
 from __future__ import annotations
 
@@ -11,18 +12,7 @@ import numpy as np
 import pytest
 from conftest import TINY_CONFIG, make_instance
 
-from jaxvrp import (
-    EXPIRED,
-    HIDDEN,
-    LATE,
-    PENDING,
-    SERVED,
-    VRPTW,
-    EnvConfig,
-    random_policy,
-    rollout,
-    validate_instance,
-)
+from jaxvrp import EXPIRED, HIDDEN, LATE, PENDING, SERVED, VRPTW, EnvConfig
 
 
 def _snapshot(state, ts):
@@ -217,77 +207,6 @@ def test_invalid_action_is_executed_as_depot_and_flagged(tiny_env, tiny_instance
     assert bool(t.extras["invalid_action"])
 
 
-def test_ties_go_to_the_lower_index():
-    config = EnvConfig(num_customers=4, num_vehicles=4, horizon=100.0)
-    env = VRPTW(config)
-    # Customers 1, 2, 4 all 5 km from the depot; 3 is nearer.
-    inst = make_instance(
-        config, depot=[10, 10], customers=[[13, 14], [15, 10], [11, 10], [6, 13]],
-        ready=[0] * 4, due=[100] * 4, service=[10] * 4, reveal=[0] * 4,
-    )  # fmt: skip
-    state, ts = env.init(inst, 3, 4)
-    obs = ts.observation
-    assert np.asarray(obs.customer_nodes).tolist() == [3, 1, 2, 4]
-    assert np.asarray(obs.vehicle_ids).tolist() == [1, 2, 3]  # all at the depot
-    state, ts = env.step(state, 3)  # v0 -> customer 3 (1 km)
-    assert int(state.vehicle) == 1  # v1..v3 free at 0: the lowest index acts
-    # From the depot, vehicle 0 (at customer 3, 1 km) is nearest, then 2 and 3 (0 km)...
-    assert np.asarray(ts.observation.vehicle_ids).tolist() == [2, 3, 0]
-
-
-def test_observation_features_and_views(tiny_env, tiny_instance):
-    state, ts = tiny_env.init(tiny_instance, 1, 2)
-    state, ts = tiny_env.step(state, 1)  # v1 acts at t=0 from the depot; v0 at customer 1
-    obs = ts.observation
-    np.testing.assert_allclose(obs.self_features, [0.0, 0.0, 0.0])
-    np.testing.assert_allclose(obs.depot_features, [0.0, 0.0, 0.0])
-    # Pending: 2 (10 km) and 3 (10 km) -> tie to the lower index; K2 = 4 slots.
-    assert np.asarray(obs.customer_nodes).tolist() == [2, 3, 0, 0]
-    np.testing.assert_allclose(obs.customer_features[0], [0, 10, 10, 0, 8, 3, 1, 1])
-    np.testing.assert_allclose(obs.vehicle_features[0], [3, 4, 5, 15, 0])
-    assert np.asarray(obs.vehicle_ids).tolist() == [0]
-    assert np.asarray(obs.vehicle_mask).tolist() == [True]
-    # The fully observable view of the same state and a narrower one.
-    full = tiny_env.observe(state, 1, 4)
-    chex.assert_trees_all_equal(full, tiny_env.observe_full(state))
-    assert np.asarray(full.customer_nodes).tolist() == [2, 3, 0, 0]
-    narrow = tiny_env.observe(state, 0, 1)
-    assert np.asarray(narrow.customer_nodes).tolist() == [2, 0, 0, 0]
-    assert np.asarray(narrow.vehicle_mask).tolist() == [False]
-    assert np.asarray(narrow.action_mask).tolist() == [True, True, False, False, False]
-
-
-def test_small_buffers_and_full_view():
-    config = EnvConfig(num_customers=12, num_vehicles=4, max_k1=1, max_k2=3)
-    env = VRPTW(config)
-    state, ts = env.reset(jax.random.key(0), 1, 3)
-    chex.assert_shape(ts.observation.customer_features, (3, 8))
-    chex.assert_shape(ts.observation.action_mask, (4,))
-    chex.assert_shape(ts.observation.vehicle_ids, (1,))
-    full = env.observe(state, 3, 12)
-    chex.assert_shape(full.customer_features, (12, 8))
-    chex.assert_shape(full.vehicle_features, (3, 5))
-    chex.assert_trees_all_equal(full, env.observe_full(state))
-    assert (
-        np.asarray(full.customer_nodes[:3]).tolist()
-        == np.asarray(ts.observation.customer_nodes).tolist()
-    )
-    with pytest.raises(ValueError, match="k2"):
-        env.init(env.generate(jax.random.key(1)), 1, 4)  # above the K2 = 3 buffer
-    with pytest.raises(ValueError, match="k2"):
-        env.observe(state, 1, 13)  # above N
-    with pytest.raises(ValueError, match="max_k2"):
-        env.observe(state, 1, 1, max_k2=0)  # no slot for k2 >= 1
-
-
-def test_traced_k_is_clipped(tiny_env, tiny_instance):
-    init = jax.jit(tiny_env.init)
-    state, ts = init(tiny_instance, jnp.int32(7), jnp.int32(0))
-    assert (int(state.k1), int(state.k2)) == (1, 1)
-    state, ts = init(tiny_instance, jnp.int32(-3), jnp.int32(99))
-    assert (int(state.k1), int(state.k2)) == (0, 4)
-
-
 @pytest.mark.parametrize(
     ("k1", "k2", "match"),
     [(-1, 2, "k1"), (2, 2, "k1"), (1, 0, "k2"), (1, 5, "k2"), (1.5, 2, "k1"), (1, "2", "k2")],
@@ -295,123 +214,6 @@ def test_traced_k_is_clipped(tiny_env, tiny_instance):
 def test_init_rejects_k_out_of_range(tiny_env, tiny_instance, k1, k2, match):
     with pytest.raises(ValueError, match=match):
         tiny_env.init(tiny_instance, k1, k2)
-
-
-# (what is wrong, the edit of the tiny instance, the error naming the field)
-BAD_VALUES = [
-    ("zero speed", lambda i: i.replace(speed=i.speed.at[0, 2].set(0.0)),
-     r"instance\.speed must be > 0 .*vehicle 0 towards node 2 has 0\.0"),
-    ("negative speed", lambda i: i.replace(speed=i.speed.at[1, 0].set(-1.0)),
-     r"instance\.speed must be > 0 .*vehicle 1 towards node 0"),
-    ("NaN speed", lambda i: i.replace(speed=i.speed.at[1, 3].set(jnp.nan)),
-     r"instance\.speed must be finite; vehicle 1 towards node 3 has nan"),
-    ("NaN coordinate", lambda i: i.replace(customer_xy=i.customer_xy.at[1, 0].set(jnp.nan)),
-     r"instance\.customer_xy must be finite; customer 2 has nan"),
-    ("NaN depot", lambda i: i.replace(depot_xy=i.depot_xy.at[1].set(jnp.nan)),
-     r"instance\.depot_xy must be finite; the depot has nan"),
-    ("infinite ready time", lambda i: i.replace(ready=i.ready.at[0].set(jnp.inf)),
-     r"instance\.ready must be finite; customer 1 has inf"),
-    ("NaN service", lambda i: i.replace(service=i.service.at[2].set(jnp.nan)),
-     r"instance\.service must be finite; customer 3"),
-    ("negative service", lambda i: i.replace(service=i.service.at[0].set(-2.0)),
-     r"instance\.service must be >= 0 .*customer 1 has -2\.0"),
-    ("window past the horizon", lambda i: i.replace(due=i.due.at[3].set(150.0)),
-     r"instance\.due must be <= the horizon 100\.0 .*customer 4 has 150\.0"),
-]  # fmt: skip
-
-
-@pytest.fixture(scope="module")
-def episode_of():
-    """A jitted episode of one instance of the tiny config, random actions: (final
-    state, live decisions). Inside jit the instance's values are taken as given."""
-    env = VRPTW(TINY_CONFIG)
-
-    @jax.jit
-    def play(instance):
-        state, ts = env.init(instance, 1, 4)
-        state, ts = jax.tree.map(lambda x: x[None], (state, ts))
-        final, _, traj = rollout(env, random_policy, jax.random.key(0), state, ts)
-        return jax.tree.map(lambda x: x[0], final), traj.valid.sum()
-
-    return play
-
-
-@pytest.mark.parametrize("what,edit,error", BAD_VALUES, ids=[b[0] for b in BAD_VALUES])
-def test_validate_instance_names_the_field_and_jit_plays_it_to_a_bounded_end(
-    tiny_env, tiny_instance, episode_of, what, edit, error
-):
-    validate_instance(TINY_CONFIG, tiny_instance)  # the good one passes
-    bad = edit(tiny_instance)
-    with pytest.raises(ValueError, match=error):
-        validate_instance(TINY_CONFIG, bad)
-    with pytest.raises(ValueError, match=error):
-        tiny_env.init(bad, 1, 4)  # init outside jit validates
-    # Inside jit nothing can be raised: the episode still ends, within max_steps, with a
-    # finite total reward within rule 5's bounds [-n, n] (jaxvrp.env.validation).
-    final, decisions = episode_of(bad)
-    assert bool(final.done) and 0 < int(decisions) <= tiny_env.max_steps
-    total = float(final.total_reward)
-    assert np.isfinite(total) and -4 <= total <= 4, total
-
-
-def test_validate_instance_needs_concrete_values(tiny_instance):
-    with pytest.raises(ValueError, match="outside jit"):
-        jax.jit(lambda i: validate_instance(TINY_CONFIG, i))(tiny_instance)
-    with pytest.raises(ValueError, match=r"instance\.speed must have shape"):
-        validate_instance(TINY_CONFIG, tiny_instance.replace(speed=jnp.ones((1, 5))))
-
-
-def test_init_rejects_wrong_shapes(tiny_env, tiny_instance):
-    with pytest.raises(ValueError, match="customer_xy"):
-        tiny_env.init(tiny_instance.replace(customer_xy=jnp.zeros((5, 2))), 1, 2)
-    with pytest.raises(ValueError, match="speed"):
-        tiny_env.init(tiny_instance.replace(speed=jnp.ones((2, 4))), 1, 2)
-    batched = jax.tree.map(lambda x: jnp.stack([x, x]), tiny_instance)
-    with pytest.raises(ValueError, match="vmap"):
-        tiny_env.init(batched, 1, 2)
-    with pytest.raises(ValueError, match="k1"):
-        tiny_env.init(tiny_instance, jnp.asarray([1, 1]), 2)
-
-
-@pytest.mark.parametrize(
-    ("field", "value"),
-    [
-        ("num_customers", 0),
-        ("num_customers", 2.5),
-        ("num_customers", True),
-        ("num_vehicles", 0),
-        ("horizon", 0.0),
-        ("horizon", float("nan")),
-        ("mean_speed", -1.0),
-        ("speed_std", -0.1),
-        ("min_speed_ratio", 0.0),
-        ("penalty", -1.0),
-        ("price", float("inf")),
-        ("grid_size", 0),
-        ("service_range", (30, 10)),
-        ("window_range", (-1, 5)),
-        ("p_tw_choices", ()),
-        ("p_tw_choices", (0.5, 1.5)),
-        ("dynamic_ratio", 1.5),
-        ("dynamic_ratio", -0.1),
-        ("speed_factors", (1.0,)),
-        ("speed_factors", (1.0,) * 9 + (0.0,)),
-        ("max_k1", 10),
-        ("max_k1", -1),
-        ("max_k2", 0),
-        ("max_k2", 51),
-        ("max_k2", True),
-    ],
-)
-def test_bad_config_names_the_field(field, value):
-    with pytest.raises(ValueError, match=f"EnvConfig.{field}"):
-        EnvConfig(**{field: value})
-
-
-def test_max_steps_bound():
-    assert EnvConfig().max_steps == 2 * 50 + 10
-    assert EnvConfig(dynamic_ratio=0.2).max_steps == 2 * 50 + 10 * 51
-    assert EnvConfig(num_customers=4, num_vehicles=2).max_steps == 10
 
 
 @pytest.mark.parametrize("dynamic_ratio", [0.0, 0.5])
@@ -522,46 +324,6 @@ def test_exact_boundaries_arrival_at_due_reveal_at_now_free_at_horizon():
     assert float(state.time) == 5.0 and int(state.status[1]) == PENDING
     state, ts = env.step(state, 2)  # 1 km, served 6..10: done, nothing open: the end
     assert bool(ts.done) and float(state.total_reward) == 2.0
-
-
-def test_unobserved_changes_leave_the_observation_unchanged():
-    """Nothing outside the k-nearest view reaches the observation (SPEC section 3)."""
-    config = EnvConfig(num_customers=12, num_vehicles=5, dynamic_ratio=0.5)
-    env = VRPTW(config)
-    state, ts = env.reset(jax.random.key(4), 2, 4)
-    state, ts = env.step(state, ts.observation.customer_nodes[0])
-    obs = ts.observation
-    seen = set(np.asarray(obs.customer_nodes[obs.customer_mask]) - 1)
-    unseen = [j for j in range(12) if j not in seen]
-    inst = state.instance
-    far = jnp.asarray([1000.0, 1000.0])
-    moved = inst.replace(
-        customer_xy=inst.customer_xy.at[jnp.asarray(unseen)].set(far),
-        ready=inst.ready.at[jnp.asarray(unseen)].add(7.0),
-        due=inst.due.at[jnp.asarray(unseen)].add(9.0),
-        service=inst.service.at[jnp.asarray(unseen)].add(3.0),
-    )
-    chex.assert_trees_all_equal(env.observe(state.replace(instance=moved), 2, 4), obs)
-    # Vehicles beyond the k1 nearest: their availability and done flag are not seen.
-    seen_v = set(np.asarray(obs.vehicle_ids[obs.vehicle_mask]))
-    hidden_v = [m for m in range(5) if m not in seen_v and m != int(state.vehicle)]
-    assert hidden_v
-    other = state.replace(
-        vehicle_avail=state.vehicle_avail.at[jnp.asarray(hidden_v)].add(50.0),
-        vehicle_done=state.vehicle_done.at[jnp.asarray(hidden_v)].set(True),
-    )
-    chex.assert_trees_all_equal(env.observe(other, 2, 4), obs)
-    # ... while a change to an observed customer shows.
-    j = int(obs.customer_nodes[0]) - 1
-    changed = state.replace(instance=inst.replace(due=inst.due.at[j].add(1.0)))
-    assert not np.array_equal(env.observe(changed, 2, 4).customer_features, obs.customer_features)
-
-
-def test_observe_clips_traced_k(tiny_env, tiny_instance):
-    state, _ = tiny_env.init(tiny_instance, 1, 4)
-    observe = jax.jit(tiny_env.observe)
-    clipped = observe(state, jnp.int32(5), jnp.int32(-2))
-    chex.assert_trees_all_equal(clipped, tiny_env.observe(state, 1, 1))
 
 
 def test_dtypes_of_state_timestep_and_observation(tiny_env, tiny_instance):

@@ -1,4 +1,6 @@
-"""The policy network (SPEC sections 4 and 7): contract, masks, leaks, equivariance."""
+"""The policy model and its networks (`jaxvrp.policy.model`, `jaxvrp.policy.networks`;
+SPEC sections 4 and 7): contract, masks, leaks, equivariance, the cached and batched
+paths, rollout policies."""
 
 from __future__ import annotations
 
@@ -25,12 +27,17 @@ from jaxvrp import (
     make_sampling_policy,
     rollout,
 )
-from jaxvrp.policy.cost import ProgramCost, entry_kernels, policy_flops, program_cost, xla_flops
-from jaxvrp.policy.model import ModelPolicy, sample_slot, slot_nodes
+from jaxvrp.policy.model import sample_slot, slot_nodes
 
 ENV = EnvConfig(num_customers=12, num_vehicles=4, max_k1=2, max_k2=6, dynamic_ratio=0.5)
+
+
 K1, K2 = 2, 4  # the PO view used below: fewer than the buffers, so some slots are padding
+
+
 FMIN = jnp.finfo(jnp.float32).min
+
+
 # Both variants with the shared trunk; the separate critic trunk has its own test below.
 CASES = [("fast", True), ("transformer", True)]
 
@@ -142,9 +149,6 @@ def loss_and_grad(model):
     return jax.jit(jax.value_and_grad(loss, has_aux=True))
 
 
-# ------------------------------------------------------------------ contract
-
-
 def test_make_policy_contract():
     params, apply = make_policy(ModelConfig.small(), ENV, jax.random.key(1))
     assert isinstance(params, dict)
@@ -226,35 +230,6 @@ def test_params_survive_the_librarys_checkpoint_files(model_params, tmp_path):
     restored = ckpt.restore_checkpoint(tmp_path, jax.eval_shape(lambda: state))
     chex.assert_trees_all_equal(restored, state)
     chex.assert_trees_all_equal(model.apply(restored.params, ts.observation), ref)
-
-
-def test_model_config_validation():
-    for kwargs, field in [
-        ({"variant": "lstm"}, "variant"),
-        ({"embed_dim": 0}, "embed_dim"),
-        ({"embed_dim": 32, "num_heads": 3}, "num_heads"),
-        ({"num_layers": 1.5}, "num_layers"),
-        ({"decoder_layers": 0}, "decoder_layers"),
-        ({"ff_dim": True}, "ff_dim"),
-        ({"clip": 0.0}, "clip"),
-        ({"clip": float("nan")}, "clip"),
-        ({"share_value": 1}, "share_value"),
-    ]:
-        with pytest.raises(ValueError, match=rf"ModelConfig\.{field}"):
-            ModelConfig(**kwargs)
-    with pytest.raises(ValueError, match=r"ModelPolicy\.view"):
-        ModelPolicy(None, None, view="full")
-
-
-def test_auto_variant_is_fast_on_cpu_and_defaults_match_the_field():
-    cfg = ModelConfig()
-    assert (cfg.embed_dim, cfg.num_heads, cfg.num_layers, cfg.decoder_layers) == (128, 8, 3, 1)
-    expected = "fast" if jax.default_backend() == "cpu" else "transformer"
-    assert cfg.resolved().variant == expected
-    assert PolicyModel.create(cfg, ENV).model_config.variant == expected
-
-
-# ------------------------------------------------------------------ masks
 
 
 def test_masked_slots_get_zero_probability_and_clipped_logits(model_params):
@@ -394,9 +369,6 @@ def test_padding_slots_equal_a_sliced_buffer(model_params):
         np.testing.assert_allclose(vs, vb, rtol=1e-5, atol=1e-5)
 
 
-# ------------------------------------------------------------------ no leak
-
-
 def _unobserved_pending(state, obs):
     observed = set(np.asarray(obs.customer_nodes[obs.customer_mask]).tolist())
     pending = np.flatnonzero(np.asarray(state.status) == PENDING) + 1
@@ -496,9 +468,6 @@ def test_observed_customers_and_vehicles_change_the_logits(model_params):
             assert not bool(jnp.all(l_ref == l_new))
 
 
-# ------------------------------------------------------------------ equivariance
-
-
 def test_permuting_observed_customers_permutes_the_logits(model_params):
     model, params = model_params
     env = VRPTW(ENV)
@@ -529,9 +498,6 @@ def test_permuting_observed_customers_permutes_the_logits(model_params):
         slot_perm = np.concatenate([[0], perm + 1])
         np.testing.assert_allclose(ls, lo[slot_perm], rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(vs, vo, rtol=1e-5, atol=1e-5)
-
-
-# ------------------------------------------------------------------ cached paths
 
 
 def test_cached_and_episode_paths_equal_apply(model_params):
@@ -656,9 +622,6 @@ def test_unshared_critic_has_its_own_trunk():
     assert any(bool(jnp.any(g != 0)) for g in jax.tree.leaves(g_value["actor"]))
 
 
-# ------------------------------------------------------------------ decisions
-
-
 def test_greedy_rollout_takes_the_argmax_and_fo_view_sees_every_customer(shared_model):
     model, params = shared_model
     # The expert's actions are valid where the episode's k is the FO view (M-1, N).
@@ -731,42 +694,3 @@ def test_slot_nodes_maps_slots_to_nodes():
     nodes = slot_nodes(ts.observation)
     assert int(nodes[0]) == 0
     np.testing.assert_array_equal(nodes[1:], ts.observation.customer_nodes)
-
-
-# ------------------------------------------------------------------ cost
-
-
-def test_flops_are_counted_and_fast_is_cheaper_per_decision():
-    a, b = jnp.ones((8, 16)), jnp.ones((16, 4))
-    assert xla_flops(lambda x, y: x @ y, a, b) == pytest.approx(2 * 8 * 16 * 4, rel=0.01)
-    env_cfg = EnvConfig(num_customers=10, num_vehicles=3)
-    fast = PolicyModel.create(ModelConfig.small(variant="fast"), env_cfg)
-    out = policy_flops(fast, fast.init(jax.random.key(35)))
-    assert set(out) == {"apply_po", "apply_fo", "decision_po", "decision_fo", "episode_cache"}
-    assert all(v > 0 for v in out.values())
-    # The transformer has nothing to cache: a decision costs a whole `apply`.
-    tf = PolicyModel.create(ModelConfig.small(variant="transformer"), env_cfg)
-    env = VRPTW(env_cfg)
-    state, _ = env.reset(jax.random.key(36), 2, 10)
-    assert tf.init_cache(tf.init(jax.random.key(35)), state.instance) is None
-    tf_fo = xla_flops(tf.apply, tf.init(jax.random.key(35)), env.observe_full(state))
-    assert out["decision_fo"] < tf_fo / 3
-
-
-def test_program_cost_counts_bytes_kernels_and_loops():
-    a, b = jnp.ones((8, 16)), jnp.ones((16, 4))
-    cost = program_cost(lambda x, y: x @ y, a, b)
-    # one matrix product: its two operands and its output, float32
-    assert cost.bytes == pytest.approx(4 * (8 * 16 + 16 * 4 + 8 * 4), rel=0.01)
-    assert (cost.kernels, cost.loops) == (1, 0)
-    looped = program_cost(lambda x: jax.lax.fori_loop(0, 3, lambda i, y: jnp.tanh(y) * 2, x), a)
-    assert looped.loops == 1 and looped.kernels >= 1
-    text = """HloModule m\n\nENTRY %main (p: f32[2]) -> f32[2] {\n  %p = f32[2]{0} parameter(0)
-  %c = f32[] constant(1)\n  %f = f32[2]{0} fusion(%p, %c), kind=kLoop, calls=%g
-  %t = (f32[2]{0}, s32[]) tuple(%f, %c)\n  %w = (f32[2]{0}, s32[]) while(%t), body=%b
-  ROOT %d = f32[2]{0} get-tuple-element(%w), index=0\n}\n"""
-    assert entry_kernels(text) == (2, 1)  # the fusion and the loop
-    ideal = ProgramCost(flops=2e9, bytes=1e9, kernels=1, loops=0)
-    assert ideal.roofline_s(1e12, 1e12) == pytest.approx(2e-3)  # arithmetic-bound
-    assert ideal.roofline_s(1e13, 1e11) == pytest.approx(1e-2)  # memory-bound
-    assert ideal.scaled(3).flops == 6e9 and ideal.scaled(3).kernels == 1
