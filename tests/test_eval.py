@@ -399,3 +399,19 @@ def test_jaxvrp_evaluate_has_one_option_per_sweep_config_field():
     )  # fmt: skip
     with pytest.raises(ValueError, match="views"):
         sweep_config_from_args(parser.parse_args(["evaluate", "run", "--views", "1-2"]))
+
+
+def test_default_expert_is_the_one_a_run_was_trained_against(tmp_path):
+    from jaxvrp.eval import default_expert
+
+    assert default_expert("cpu-macopo-k2") == "cpu-expert"  # shipped: by its name
+    assert default_expert("cpu-expert") == "cpu-expert"  # an expert run is its own
+    import shutil
+
+    from jaxvrp.train.checkpoint import run_path
+
+    run = tmp_path / "macopo"
+    shutil.copytree(run_path("cpu-macopo-k2"), run)
+    info = json.loads((run / "run.json").read_text())
+    (run / "run.json").write_text(json.dumps({**info, "expert_dir": str(tmp_path / "gone")}))
+    assert default_expert(str(run)) is None  # its expert no longer exists

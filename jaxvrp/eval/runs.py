@@ -15,7 +15,7 @@ from typing import Any
 
 from jaxvrp.env.config import EnvConfig
 from jaxvrp.policy.model import PolicyModel
-from jaxvrp.train.checkpoint import load_run, read_config, run_path
+from jaxvrp.train.checkpoint import SHIPPED, load_run, read_config, run_path
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,7 +49,8 @@ def load_for(run: str, config: EnvConfig, label: str | None = None) -> LoadedPol
 
 def default_expert(run: str) -> str | None:
     """The FO expert to compare `run` with: itself for an expert run, else the expert
-    its stage 2 was trained against (run.json), if that directory or name still exists."""
+    its stage 2 was trained against (run.json), if that directory or name still exists
+    (a policy that ships with jaxvrp by its name, so outputs name it as users do)."""
     path = run_path(run)
     if read_config(path).stage == "expert":
         return str(run)
@@ -58,6 +59,7 @@ def default_expert(run: str) -> str | None:
     if expert is None:
         return None
     try:
-        return str(run_path(expert))
+        found = run_path(expert)
     except ValueError:
         return None
+    return found.name if found.resolve().parent == SHIPPED else str(found)
