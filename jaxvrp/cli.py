@@ -156,15 +156,17 @@ def _train_parser(sub):
 
 
 def _collect(args, fields) -> dict:
+    """{field: value} of the options given; `fields`: {dest: (field, converter)} or
+    {dest: (field, converter, flag)}. A value that does not convert names its option."""
     out = {}
-    for dest, (name, convert) in fields.items():
+    for dest, (name, convert, *flag) in fields.items():
         raw = getattr(args, dest)
         if raw is None:
             continue
         try:
             out[name] = convert(raw)
         except ValueError as e:
-            flag = "--" + dest.replace("__", ".").replace("_", "-")
+            flag = flag[0] if flag else "--" + dest.replace("__", ".").replace("_", "-")
             raise ValueError(f"{flag}: {e}") from None
     return out
 
@@ -287,7 +289,7 @@ def add_sweep_options(parser) -> dict[str, tuple[str, object]]:
             flag = "--no-" + f.name.replace("_", "-")
             group.add_argument(flag, dest=dest, action="store_const", const=False,
                                help=f"turn {f.name} off: {f.metadata['help']}")  # fmt: skip
-            out[dest] = (f.name, lambda v: v)
+            out[dest] = (f.name, lambda v: v, flag)
             continue
         if f.name == "views":
             kwargs = {"nargs": "+", "metavar": "K1:K2"}
@@ -297,7 +299,7 @@ def add_sweep_options(parser) -> dict[str, tuple[str, object]]:
         if f.metadata.get("metavar"):
             kwargs["metavar"] = f.metadata["metavar"]
         group.add_argument(flag, dest=dest, default=None, help=text, **kwargs)
-        out[dest] = (f.name, convert)
+        out[dest] = (f.name, convert, flag)
     return out
 
 

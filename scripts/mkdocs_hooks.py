@@ -53,6 +53,7 @@ def _targets(repo_path: str) -> list[str]:
 
 
 def on_files(files, config):
+    _repo_of.clear()  # `mkdocs serve` keeps this module between rebuilds
     for f in files:
         _repo_of[f.src_uri] = "docs/" + f.src_uri
     todo = [HOME, *SEEDS] + [p for p in _repo_of.values() if p.endswith(".md")]

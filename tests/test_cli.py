@@ -45,6 +45,9 @@ def test_cli_evaluates_a_file_with_baselines_and_hindsight(tmp_path, capsys):
     methods = {r["method"] for r in data["rows"]}
     assert {"cpu-macopo-k20", EXPERT, "earliest_due_feasible", "hindsight"} <= methods
     assert {r["set"] for r in data["rows"]} == {"tiny"}
+    recorded = data["settings"]  # the SweepConfig it ran with; sizes do not apply to files
+    assert recorded["files"] == [str(path)] and recorded["vehicles"] == [2]
+    assert recorded["instances"] is None and recorded["labels"] == ["cpu-macopo-k20"]
     views = {(r["k1"], r["k2"]) for r in data["rows"] if r["method"] == "cpu-macopo-k20"}
     assert views == {(1, 3), (1, 1)}
     for name in ("sweep.csv", "sweep.md", "fig4_k1_tiny.png", "fig5_k2_tiny.png", "tv_tiny.png"):

@@ -348,6 +348,8 @@ def test_sweep_config_names_the_field_of_every_bad_value():
     assert SweepConfig(k2=(5, 30, 10)).k2_for(20) == [5, 10]
     assert SweepConfig(hindsight=(0.5,)).hindsight_time(1) == 0.5
     hash(config)
+    numpy_ints = SweepConfig(k2=np.array([5, 10]), views=[(np.int64(1), np.int32(3))])
+    assert numpy_ints.k2 == (5, 10) and type(numpy_ints.k2[0]) is int  # JSON-friendly
     for kwargs, field in [
         ({"instances": 0}, "instances"),
         ({"instances": 2.5}, "instances"),
@@ -397,8 +399,9 @@ def test_jaxvrp_evaluate_has_one_option_per_sweep_config_field():
         speed_std=0.1, baselines=False, hindsight=(0.5,), labels=("mine",),
         buffers=(40, 8), rolling_iterations=3,
     )  # fmt: skip
-    with pytest.raises(ValueError, match="views"):
-        sweep_config_from_args(parser.parse_args(["evaluate", "run", "--views", "1-2"]))
+    for bad, flag in [(["--views", "1-2"], "--views: "), (["--vehicles", "x"], "--vehicles: ")]:
+        with pytest.raises(ValueError, match=flag):  # the option named as it is typed
+            sweep_config_from_args(parser.parse_args(["evaluate", "run", *bad]))
 
 
 def test_default_expert_is_the_one_a_run_was_trained_against(tmp_path):

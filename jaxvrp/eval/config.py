@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import os
-from collections.abc import Sequence
 from typing import Any
 
 
@@ -22,6 +22,11 @@ def _field(default: Any, help: str, flag: str | None = None, metavar: str | None
     return dataclasses.field(
         default=default, metadata={"help": help, "flag": flag, "metavar": metavar}
     )
+
+
+def _as_int(x):
+    """A NumPy integer as a Python int (the config stays JSON-friendly); else as given."""
+    return int(x) if isinstance(x, numbers.Integral) and not isinstance(x, bool) else x
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,11 +113,18 @@ class SweepConfig:
                      "rolling_k2", "buffers"):  # fmt: skip
             value = getattr(self, name)
             if value is not None and not isinstance(value, tuple):
-                if isinstance(value, (str, bytes, os.PathLike)) or not isinstance(value, Sequence):
+                if isinstance(value, (str, bytes, os.PathLike, dict)) or not hasattr(
+                    value, "__iter__"
+                ):
                     raise ValueError(f"{name} must be a sequence; got {value!r}")
                 value = tuple(value)
             if name == "views" and value is not None:
-                value = tuple(tuple(v) if isinstance(v, Sequence) else v for v in value)
+                value = tuple(tuple(v) if hasattr(v, "__iter__") else v for v in value)
+                value = tuple(
+                    tuple(_as_int(x) for x in v) if isinstance(v, tuple) else v for v in value
+                )
+            elif name in ("sizes", "vehicles", "k2", "rolling_k2", "buffers") and value is not None:
+                value = tuple(_as_int(x) for x in value)
             if name == "files" and value is not None:
                 value = tuple(str(v) for v in value)
             object.__setattr__(self, name, value)
@@ -123,7 +135,8 @@ class SweepConfig:
             value = getattr(self, name) if value is None else value
             if optional and value is None:
                 return
-            if not (isinstance(value, int) and not isinstance(value, bool) and value >= lo):
+            integral = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+            if not (integral and value >= lo):
                 raise ValueError(f"{name} must be an int >= {lo}; got {value!r}")
 
         def positive(name, value):
@@ -160,7 +173,8 @@ class SweepConfig:
                 raise ValueError("rolling_horizon runs on one device (num_devices = 1)")
         if self.views is not None:
             bad = [v for v in self.views if not (
-                isinstance(v, tuple) and len(v) == 2 and all(isinstance(x, int) for x in v)
+                isinstance(v, tuple) and len(v) == 2
+                and all(isinstance(x, numbers.Integral) and not isinstance(x, bool) for x in v)
                 and v[0] >= 0 and v[1] >= 1)]  # fmt: skip
             if not self.views or bad:
                 raise ValueError(

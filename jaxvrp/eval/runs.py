@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 from typing import Any
 
 from jaxvrp.env.config import EnvConfig
@@ -62,4 +63,5 @@ def default_expert(run: str) -> str | None:
         found = run_path(expert)
     except ValueError:
         return None
-    return found.name if found.resolve().parent == SHIPPED else str(found)
+    shipped = found.resolve().parent == SHIPPED and not Path(found.name).exists()
+    return found.name if shipped else str(found)  # a name no local folder shadows
