@@ -362,11 +362,15 @@ def _evaluate(args) -> int:
         config = dataclasses.replace(config, expert=expert)
     t0 = time.perf_counter()
     result = k_sweep(args.runs, config, cache_dir=args.out)
+    recorded = dataclasses.asdict(config)
+    if config.files is not None:  # one instance per file: sizes and instances do not apply
+        recorded.update(instances=None, sizes=None)
+    if config.views is not None:
+        recorded["views"] = [f"{k1}:{k2}" for k1, k2 in config.views]
     settings = {
         "runs": [str(r) for r in args.runs],
-        **{
-            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()
-        },
+        **{k: list(v) if isinstance(v, tuple) else v for k, v in recorded.items()},
+        "labels": list(config.labels or [str(r) for r in args.runs]),
         "device": f"{jax.devices()[0].platform} x{jax.local_device_count()}",
         "seconds": time.perf_counter() - t0,
     }
