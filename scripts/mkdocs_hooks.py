@@ -36,20 +36,24 @@ def _site_of(repo_path: str) -> str:
     return repo_path
 
 
+def _resolve(repo_path: str, target: str) -> str | None:
+    """The repository file that the link `target` (its anchor dropped) in the file
+    `repo_path` points to (a folder's README.md for a folder), or None: an external link,
+    or one to nothing (left as written, for the strict build to report)."""
+    path = target.split("#")[0]
+    if not path or "://" in path or path.startswith(("mailto:", "/")):
+        return None
+    resolved = posixpath.normpath(posixpath.join(posixpath.dirname(repo_path), path))
+    if (ROOT / resolved).is_dir():
+        resolved = posixpath.join(resolved, "README.md")
+    return resolved if (ROOT / resolved).is_file() else None
+
+
 def _targets(repo_path: str) -> list[str]:
     """Repository paths of the existing files that a Markdown file links to."""
     text = (ROOT / repo_path).read_text(encoding="utf-8")
-    out = []
-    for _, target, _ in LINK.findall(text):
-        path = target.split("#")[0]
-        if not path or "://" in path or path.startswith(("mailto:", "/")):
-            continue
-        resolved = posixpath.normpath(posixpath.join(posixpath.dirname(repo_path), path))
-        if (ROOT / resolved).is_dir():
-            resolved = posixpath.join(resolved, "README.md")
-        if (ROOT / resolved).is_file():
-            out.append(resolved)
-    return out
+    found = (_resolve(repo_path, target) for _, target, _ in LINK.findall(text))
+    return [path for path in found if path is not None]
 
 
 def on_files(files, config):
@@ -77,18 +81,11 @@ def on_page_markdown(markdown, page, config, files):
     here = posixpath.dirname(page.file.src_uri)
 
     def rewrite(match):
-        target = match.group(2)
-        path, _, anchor = target.partition("#")
-        if not path or "://" in path or path.startswith(("mailto:", "/")):
+        resolved = _resolve(repo_path, match.group(2))
+        if resolved is None:
             return match.group(0)
-        resolved = posixpath.normpath(posixpath.join(posixpath.dirname(repo_path), path))
-        if not (ROOT / resolved).exists():
-            return match.group(0)  # broken: left for the strict build to report
-        if (ROOT / resolved).is_dir():
-            resolved = posixpath.join(resolved, "README.md")
-            if not (ROOT / resolved).is_file():
-                return match.group(0)
+        _, hash_, anchor = match.group(2).partition("#")
         new = posixpath.relpath(_site_of(resolved), here or ".")
-        return match.group(1) + new + ("#" + anchor if anchor else "") + match.group(3)
+        return match.group(1) + new + hash_ + anchor + match.group(3)
 
     return LINK.sub(rewrite, markdown)

@@ -24,9 +24,19 @@ def _field(default: Any, help: str, flag: str | None = None, metavar: str | None
     )
 
 
+# The fields that hold sequences: given as any sequence (a list, an array), stored as tuples.
+_SEQUENCES = ("sizes", "vehicles", "files", "k2", "views", "labels", "hindsight",
+              "rolling_k2", "buffers")  # fmt: skip
+
+
+def _is_int(x) -> bool:
+    """An integer (a NumPy one too), not a bool."""
+    return isinstance(x, numbers.Integral) and not isinstance(x, bool)
+
+
 def _as_int(x):
     """A NumPy integer as a Python int (the config stays JSON-friendly); else as given."""
-    return int(x) if isinstance(x, numbers.Integral) and not isinstance(x, bool) else x
+    return int(x) if _is_int(x) else x
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,24 +119,20 @@ class SweepConfig:
     progress: bool = _field(True, "progress bars")
 
     def __post_init__(self):
-        for name in ("sizes", "vehicles", "files", "k2", "views", "labels", "hindsight",
-                     "rolling_k2", "buffers"):  # fmt: skip
+        for name in _SEQUENCES:
             value = getattr(self, name)
-            if value is not None and not isinstance(value, tuple):
-                if isinstance(value, (str, bytes, os.PathLike, dict)) or not hasattr(
-                    value, "__iter__"
-                ):
-                    raise ValueError(f"{name} must be a sequence; got {value!r}")
-                value = tuple(value)
-            if name == "views" and value is not None:
-                value = tuple(tuple(v) if hasattr(v, "__iter__") else v for v in value)
+            if value is None:
+                continue
+            if isinstance(value, (str, bytes, os.PathLike, dict)) or not hasattr(value, "__iter__"):
+                raise ValueError(f"{name} must be a sequence; got {value!r}")  # lists, arrays pass
+            if name == "views":
                 value = tuple(
-                    tuple(_as_int(x) for x in v) if isinstance(v, tuple) else v for v in value
+                    tuple(map(_as_int, v)) if hasattr(v, "__iter__") else v for v in value
                 )
-            elif name in ("sizes", "vehicles", "k2", "rolling_k2", "buffers") and value is not None:
-                value = tuple(_as_int(x) for x in value)
-            if name == "files" and value is not None:
-                value = tuple(str(v) for v in value)
+            elif name == "files":
+                value = tuple(map(str, value))
+            else:
+                value = tuple(map(_as_int, value))
             object.__setattr__(self, name, value)
         self._check()
 
@@ -135,8 +141,7 @@ class SweepConfig:
             value = getattr(self, name) if value is None else value
             if optional and value is None:
                 return
-            integral = isinstance(value, numbers.Integral) and not isinstance(value, bool)
-            if not (integral and value >= lo):
+            if not (_is_int(value) and value >= lo):
                 raise ValueError(f"{name} must be an int >= {lo}; got {value!r}")
 
         def positive(name, value):
@@ -174,7 +179,7 @@ class SweepConfig:
         if self.views is not None:
             bad = [v for v in self.views if not (
                 isinstance(v, tuple) and len(v) == 2
-                and all(isinstance(x, numbers.Integral) and not isinstance(x, bool) for x in v)
+                and all(_is_int(x) for x in v)
                 and v[0] >= 0 and v[1] >= 1)]  # fmt: skip
             if not self.views or bad:
                 raise ValueError(
