@@ -241,9 +241,10 @@ def _train(args) -> int:
         env = config.env
         sizes = f"N={env.num_customers}, M={env.num_vehicles}"
         if env.mixed_sizes:
-            sizes += (
-                f" buffers, n in {env.num_customers_range or (env.num_customers,) * 2}, "
-                f"m in {env.num_vehicles_range or (env.num_vehicles,) * 2}"
+            sizes += f" buffers, n in {env.num_customers_range or (env.num_customers,) * 2}, " + (
+                f"m = round(r n), r in {env.fleet_ratio_range}"
+                if env.fleet_ratio_range is not None
+                else f"m in {env.num_vehicles_range or (env.num_vehicles,) * 2}"
             )
         print(
             f"jaxvrp train: stage {config.stage}, preset {args.preset}, "
@@ -427,7 +428,6 @@ def _render_parser(sub):
 
 
 def _render(args) -> int:
-    import dataclasses
 
     import jax
 
@@ -458,9 +458,7 @@ def _render(args) -> int:
         base = trained if trained is not None else EnvConfig(num_customers=20, num_vehicles=4)
         n = args.num_customers if args.num_customers is not None else base.num_customers
         m = args.num_vehicles if args.num_vehicles is not None else base.num_vehicles
-        config = dataclasses.replace(base, num_customers=n, num_vehicles=m, max_k1=None,
-                                     max_k2=None, num_customers_range=None,
-                                     num_vehicles_range=None)  # fmt: skip
+        config = base.at_size(n, m)
         instance = VRPTW(config).generate(jax.random.key(args.seed))
     n, m = config.num_customers, config.num_vehicles
     k1 = m - 1 if args.k1 is None else args.k1

@@ -69,11 +69,10 @@ def test_normalized_advantages_have_zero_mean_unit_std_on_live_steps():
 
 # ---------------------------------------------------------------- the expert's guidance
 
-# The FO expert's slots: depot, nodes 3, 1, 2, then an empty slot; probabilities 0.1,
-# 0.2, 0.3, 0.4. The PO view holds the depot, nodes 1 and 3, then two empty slots.
-EXPERT_LOGITS = jnp.array([math.log(0.1), math.log(0.2), math.log(0.3), math.log(0.4), FMIN])
-EXPERT_NODES = jnp.array([3, 1, 2, 0])
-EXPERT_MASK = jnp.array([True, True, True, True, False])
+# The FO expert's logits over nodes 0..4: the depot, nodes 1, 2, 3 with probabilities
+# 0.1, 0.3, 0.4, 0.2, node 4 masked (not pending). The PO view holds the depot, nodes 1
+# and 3, then two empty slots.
+EXPERT_LOGITS = jnp.array([math.log(0.1), math.log(0.3), math.log(0.4), math.log(0.2), FMIN])
 PO_NODES = jnp.array([1, 3, 0, 0])
 PO_MASK = jnp.array([True, True, True, False, False])
 MU_TILDE = np.array([0.1, 0.3, 0.2, 0.0, 0.0]) / 0.6  # depot, node 1, node 3
@@ -85,9 +84,7 @@ def _pi_logits():
 
 
 def test_renormalised_expert_moves_mass_by_node_and_reports_what_falls_outside():
-    log_mu, outside = losses.renormalised_expert(
-        EXPERT_LOGITS, EXPERT_NODES, EXPERT_MASK, PO_NODES, PO_MASK
-    )
+    log_mu, outside = losses.renormalised_expert(EXPERT_LOGITS, PO_NODES, PO_MASK)
     np.testing.assert_allclose(jnp.exp(log_mu), MU_TILDE, atol=1e-6)
     np.testing.assert_allclose(outside, 0.4, rtol=1e-5)  # node 2 is outside the PO view
     assert bool(jnp.all(jnp.exp(log_mu)[~PO_MASK] == 0))
@@ -95,9 +92,7 @@ def test_renormalised_expert_moves_mass_by_node_and_reports_what_falls_outside()
 
 
 def test_cross_entropy_and_kl_on_a_hand_computed_case():
-    log_mu, _ = losses.renormalised_expert(
-        EXPERT_LOGITS, EXPERT_NODES, EXPERT_MASK, PO_NODES, PO_MASK
-    )
+    log_mu, _ = losses.renormalised_expert(EXPERT_LOGITS, PO_NODES, PO_MASK)
     valid = jnp.array([True])
     ce, metrics = losses.cross_observability_divergence(
         _pi_logits()[None], PO_MASK[None], log_mu[None], valid
@@ -118,7 +113,7 @@ def test_cross_entropy_and_kl_on_a_hand_computed_case():
         lambda e: losses.cross_observability_divergence(
             _pi_logits()[None],
             PO_MASK[None],
-            losses.renormalised_expert(e, EXPERT_NODES, EXPERT_MASK, PO_NODES, PO_MASK)[0][None],
+            losses.renormalised_expert(e, PO_NODES, PO_MASK)[0][None],
             valid,
         )[0]
     )(EXPERT_LOGITS)
@@ -126,9 +121,7 @@ def test_cross_entropy_and_kl_on_a_hand_computed_case():
 
 
 def test_kl_is_zero_when_the_policy_equals_the_renormalised_expert():
-    log_mu, _ = losses.renormalised_expert(
-        EXPERT_LOGITS, EXPERT_NODES, EXPERT_MASK, PO_NODES, PO_MASK
-    )
+    log_mu, _ = losses.renormalised_expert(EXPERT_LOGITS, PO_NODES, PO_MASK)
     logits = jnp.where(PO_MASK, log_mu + 3.0, FMIN)  # same distribution, shifted logits
     _, m = losses.cross_observability_divergence(
         logits[None], PO_MASK[None], log_mu[None], jnp.array([True])
@@ -145,16 +138,13 @@ def test_fully_masked_rows_and_dead_steps_keep_losses_and_gradients_finite():
     masks = jnp.stack([PO_MASK, only_depot, jnp.zeros(a, bool)])  # [T=3, A]
     logits = jnp.stack([_pi_logits(), jnp.where(only_depot, 0.3, FMIN), jnp.full(a, FMIN)])
     expert = jnp.stack([EXPERT_LOGITS, jnp.where(only_depot, 1.0, FMIN), jnp.full(a, FMIN)])
-    expert_nodes = jnp.stack([EXPERT_NODES, jnp.zeros(4, int), jnp.zeros(4, int)])
     po_nodes = jnp.stack([PO_NODES, jnp.zeros(4, int), jnp.zeros(4, int)])
     valid = jnp.array([True, True, False])
     reward = jnp.array([1.0, -1.0, jnp.nan])
     values = jnp.array([0.2, 0.1, jnp.nan])
 
     def total(logits, values):
-        log_mu, outside = losses.renormalised_expert(
-            expert, expert_nodes, jnp.stack([EXPERT_MASK, only_depot, masks[2]]), po_nodes, masks
-        )
+        log_mu, outside = losses.renormalised_expert(expert, po_nodes, masks)
         ret = losses.reward_to_go(reward, valid)
         adv = losses.normalize(losses.advantages(ret, values, valid), valid)
         logp = losses.chosen_log_prob(logits, jnp.array([1, 0, 0]))

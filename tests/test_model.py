@@ -27,6 +27,7 @@ from jaxvrp import (
     make_sampling_policy,
     rollout,
 )
+from jaxvrp.policy.masks import action_mask
 from jaxvrp.policy.model import sample_slot, slot_nodes
 
 ENV = EnvConfig(num_customers=12, num_vehicles=4, max_k1=2, max_k2=6, dynamic_ratio=0.5)
@@ -54,6 +55,11 @@ def shared_model(request):
     """One model per variant (shared trunk), for the tests that compile rollouts."""
     model = PolicyModel.create(ModelConfig.small(variant=request.param), ENV)
     return model, model.init(jax.random.key(0))
+
+
+def allowed(model: PolicyModel, obs) -> jax.Array:
+    """[1+K2] bool: the slots the model may choose (the depot guard applied)."""
+    return action_mask(obs, model.env_config.mean_speed, model.model_config.depot_guard)
 
 
 @functools.cache
@@ -138,12 +144,13 @@ def loss_and_grad(model):
     def loss(p, st, obs):
         cache = model.init_cache(p, st.instance)
         outs = (model.apply(p, obs), model.apply_cached(p, cache, obs))
+        mask = allowed(model, obs)
         total = 0.0
         for logits, value in outs:
             logp = jax.nn.log_softmax(logits)
             probs = jnp.exp(logp)
-            entropy = -jnp.sum(jnp.where(obs.action_mask, probs * logp, 0.0))
-            total += jnp.sum(jnp.where(obs.action_mask, logp, 0.0)) + entropy + value**2
+            entropy = -jnp.sum(jnp.where(mask, probs * logp, 0.0))
+            total += jnp.sum(jnp.where(mask, logp, 0.0)) + entropy + value**2
         return total, outs
 
     return jax.jit(jax.value_and_grad(loss, has_aux=True))
@@ -159,7 +166,10 @@ def test_make_policy_contract():
     chex.assert_shape(logits, (1 + ENV.K2,))
     chex.assert_shape(value, ())
     assert logits.dtype == jnp.float32 and value.dtype == jnp.float32
-    np.testing.assert_array_equal(logits == FMIN, ~ts.observation.action_mask)
+    # At t = 0 every vehicle is at the depot with reachable customers in view: the
+    # depot guard refuses the depot there; the rest of the mask is the observation's.
+    expected = ts.observation.action_mask.at[0].set(False)
+    np.testing.assert_array_equal(logits == FMIN, ~expected)
 
 
 @pytest.mark.parametrize("jit", [False, True])
@@ -299,7 +309,7 @@ def test_single_vehicle_env_stays_finite(shared_model):
 
     def training_loss(p):
         logits, values = solo.apply_episode(p, inst, episode_obs)
-        logp = jnp.where(obs.action_mask, jax.nn.log_softmax(logits), 0.0)
+        logp = jnp.where(allowed(solo, obs), jax.nn.log_softmax(logits), 0.0)
         return jnp.sum(logp) + jnp.sum(values**2), (logits, values)
 
     def run(p):
@@ -311,7 +321,7 @@ def test_single_vehicle_env_stays_finite(shared_model):
     chex.assert_tree_all_finite((paths, value, episode, grads))
     assert sum(float(jnp.sum(g**2)) for g in jax.tree.leaves(grads)) > 0
     (la, va), (lc, vc) = paths
-    np.testing.assert_array_equal(la == FMIN, ~obs.action_mask)
+    np.testing.assert_array_equal(la == FMIN, ~allowed(solo, obs))
     assert bool(jnp.any(obs.action_mask[1:]))  # customers to score, not just the depot
     for logits, value in [(lc, vc), (episode[0][0], episode[1][0])]:
         np.testing.assert_allclose(logits, la, rtol=1e-5, atol=1e-5)
@@ -522,7 +532,7 @@ def test_cached_and_episode_paths_equal_apply(model_params):
 def test_cached_slot_path_above_the_unroll_bound_equals_apply(shared_model, monkeypatch):
     """A PO decision reads its K2 gathered cache rows with unrolled multiply-adds up to
     `UNROLL_CANDIDATES` slots and with a matrix product above: both equal `apply`."""
-    from jaxvrp.policy import networks
+    from jaxvrp.policy import fast as networks
 
     model, params = shared_model
     if model.model_config.variant != "fast":

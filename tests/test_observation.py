@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import make_instance
 
-from jaxvrp import VRPTW, EnvConfig
+from jaxvrp import PENDING, VRPTW, EnvConfig
 
 
 def test_ties_go_to_the_lower_index():
@@ -122,3 +122,28 @@ def test_observe_clips_traced_k(tiny_env, tiny_instance):
     observe = jax.jit(tiny_env.observe)
     clipped = observe(state, jnp.int32(5), jnp.int32(-2))
     chex.assert_trees_all_equal(clipped, tiny_env.observe(state, 1, 1))
+
+
+def test_the_fo_view_in_node_order_is_observe_full_permuted():
+    config = EnvConfig(num_customers=30, num_vehicles=6)
+    env = VRPTW(config)
+    state, ts = env.reset(jax.random.key(3), 5, 30)
+    step = jax.jit(env.step)
+    for _ in range(9):  # vehicles spread out, customers served
+        state, ts = step(state, ts.observation.customer_nodes[0])
+    full, nodes = jax.jit(lambda s: (env.observe_full(s), env.observe_nodes(s)))(state)
+    pending = np.asarray(state.status == PENDING)
+    np.testing.assert_array_equal(nodes.customer_mask, pending)
+    np.testing.assert_array_equal(nodes.customer_nodes, np.where(pending, np.arange(1, 31), 0))
+    filled = np.asarray(full.customer_mask)
+    rows = np.asarray(full.customer_nodes)[filled] - 1
+    np.testing.assert_array_equal(nodes.customer_features[rows], full.customer_features[filled])
+    assert not np.any(np.asarray(nodes.customer_features)[~pending])
+    for name in ("self_features", "depot_features", "vehicle"):
+        np.testing.assert_array_equal(getattr(nodes, name), getattr(full, name))
+    # The same other vehicles, in index order instead of by distance.
+    order = np.argsort(np.asarray(full.vehicle_ids))
+    np.testing.assert_array_equal(nodes.vehicle_ids, np.asarray(full.vehicle_ids)[order])
+    np.testing.assert_array_equal(nodes.vehicle_features, np.asarray(full.vehicle_features)[order])
+    assert int(state.vehicle) not in np.asarray(nodes.vehicle_ids).tolist()
+    np.testing.assert_array_equal(nodes.action_mask, np.concatenate([[True], pending]))

@@ -192,6 +192,30 @@ def test_mixed_size_batch_draws_sizes_and_never_shows_padding():
     assert np.all((final.status == ABSENT) == (np.arange(12)[None] >= n[:, None]))
 
 
+def test_a_fleet_ratio_draws_each_fleet_from_its_own_size():
+    """m = round(r n), r ~ U(lo, hi), clipped to [1, M]: every draw within the rounded
+    bounds, the bounds themselves reached over a batch, and a fixed-size config unchanged
+    by the option's key."""
+    config = EnvConfig(num_customers=40, num_vehicles=8, num_customers_range=(4, 40),
+                       fleet_ratio_range=(0.05, 0.25))  # fmt: skip
+    inst = jax.jit(jax.vmap(VRPTW(config).generate))(jax.random.split(jax.random.key(5), 512))
+    n, m = np.asarray(inst.num_customers), np.asarray(inst.num_vehicles)
+    assert np.all(m >= np.maximum(1, np.round(0.05 * n) - 1)) and np.all(m <= 8)
+    assert np.all(m <= np.clip(np.round(0.25 * n) + 1, 1, 8))
+    assert m.min() == 1 and m.max() == 8 and config.mixed_sizes
+    ratio = m[n >= 36] / n[n >= 36]
+    assert ratio.min() < 0.08 and ratio.max() > 0.19  # the range is covered at large n
+    fixed = VRPTW(EnvConfig(num_customers=40, num_vehicles=8)).generate(jax.random.key(5))
+    assert fixed.num_vehicles is None
+    for bad in ((0.0, 0.2), (0.3, 0.2), (0.1,)):
+        with pytest.raises(ValueError, match="fleet_ratio_range"):
+            EnvConfig(fleet_ratio_range=bad)
+    with pytest.raises(ValueError, match="fleet_ratio_range must be None when num_vehicles"):
+        EnvConfig(num_vehicles=4, num_vehicles_range=(1, 4), fleet_ratio_range=(0.1, 0.2))
+    single = config.at_size(20, 4)
+    assert (single.num_customers, single.num_vehicles, single.mixed_sizes) == (20, 4, False)
+
+
 def test_sizes_and_ranges_are_checked():
     with pytest.raises(ValueError, match="num_customers_range"):
         EnvConfig(num_customers=10, num_customers_range=(5, 11))

@@ -233,7 +233,8 @@ def _hand_batch():
     traj.valid = jnp.asarray([[True, True, False]])
     traj.reward = jnp.asarray([[1.0, 2.0, 0.0]])
     traj.info = {"slot": jnp.asarray([[0, 1, 0]])}
-    traj.observation = traj.full_observation = obs
+    traj.action = traj.info["slot"]  # stage 1 scores the chosen node (here = the slot)
+    traj.observation, traj.state = obs, None
     return traj
 
 
@@ -304,6 +305,19 @@ def test_gradient_clipping_and_init_from_expert(expert_run):
                           "k2_range": (3, 4)})  # fmt: skip
     start = make_train(mapg, expert_dir).init_state()
     chex.assert_trees_all_equal(start.params, final.params)
+    # init_from: any stage starts from a run's latest parameters (fine-tuning); its
+    # model must hold the same parameters (the depot guard may differ)
+    tuned = dataclasses.replace(config, init_from=str(expert_dir), iterations=7)
+    trainer = make_train(tuned)
+    chex.assert_trees_all_equal(trainer.init_state().params, final.params)
+    assert trainer.init_iteration == ckpt.latest_iteration(expert_dir)
+    unguarded = dataclasses.replace(tuned.model, depot_guard=False)
+    make_train(dataclasses.replace(tuned, model=unguarded))
+    wider = dataclasses.replace(tuned.model, embed_dim=2 * tuned.model.embed_dim)
+    with pytest.raises(ValueError, match=r"init_from .*differs from this run's"):
+        make_train(dataclasses.replace(tuned, model=wider))
+    with pytest.raises(ValueError, match=r"TrainConfig\.init_from must be None when"):
+        dataclasses.replace(mapg, init_from=str(expert_dir))
     fresh = make_train(TrainConfig(**{**mapg.__dict__, "init_from_expert": False})).init_state()
     assert not all(
         np.array_equal(a, b)
@@ -436,8 +450,15 @@ def test_bad_config_values_stop_with_the_field_named():
 
 def test_a_stored_config_from_before_a_field_was_added_loads_as_it_ran():
     stored = TrainConfig(lr_schedule="constant").to_dict()
+    assert stored["model"]["depot_guard"] is True  # every run records its guard
     del stored["lr_schedule"]  # written before the field existed
     assert TrainConfig.from_dict(stored) == TrainConfig(lr_schedule="constant")
+    # The depot guard is a mask on the outputs: a run from before it loads with it on
+    # (the default of evaluation), unless its config.json says false.
+    del stored["model"]["depot_guard"], stored["init_from"], stored["env"]["fleet_ratio_range"]
+    assert TrainConfig.from_dict(stored).model.depot_guard is True
+    stored["model"]["depot_guard"] = False
+    assert TrainConfig.from_dict(stored).model.depot_guard is False
     stored["lr_shedule"] = "cosine"  # a misspelt field is still refused
     with pytest.raises(ValueError, match=r"unknown TrainConfig fields \['lr_shedule'\]"):
         TrainConfig.from_dict(stored)

@@ -45,6 +45,10 @@ class EnvConfig:
         "Per-instance sizes"); `None` means n = N.
       num_vehicles_range: (lo, hi) with 1 <= lo <= hi <= M: each instance's own number
         of vehicles m ~ U(lo, hi) (vehicles m..M-1 absent); `None` means m = M.
+      fleet_ratio_range: (lo, hi) with 0 < lo <= hi: each instance's fleet follows its
+        own number of customers, m = round(r n) clipped to [1, M] with r drawn uniformly
+        from [lo, hi] (a float), e.g. (0.05, 0.25) for M from n/20 to n/4; instead of
+        `num_vehicles_range` (give one or neither); `None`: no ratio.
     """
 
     num_customers: int = 50
@@ -65,6 +69,7 @@ class EnvConfig:
     max_k2: int | None = None
     num_customers_range: tuple[int, int] | None = None
     num_vehicles_range: tuple[int, int] | None = None
+    fleet_ratio_range: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         n, m = self.num_customers, self.num_vehicles
@@ -121,6 +126,16 @@ class EnvConfig:
                 and 1 <= r[0] <= r[1] <= full
             )
             _check(ok, name, f"None or (lo, hi) with 1 <= lo <= hi <= {size} = {full}", r)
+        r = self.fleet_ratio_range
+        ok = r is None or (
+            isinstance(r, tuple)
+            and len(r) == 2
+            and all(is_finite(x) for x in r)
+            and 0 < r[0] <= r[1]
+        )
+        _check(ok, "fleet_ratio_range", "None or (lo, hi) with 0 < lo <= hi", r)
+        if r is not None and self.num_vehicles_range is not None:
+            _check(False, "fleet_ratio_range", "None when num_vehicles_range is given", r)
 
     @property
     def num_nodes(self) -> int:
@@ -150,10 +165,28 @@ class EnvConfig:
         reveals = n if self.dynamic_ratio > 0 else 0
         return 2 * n + m * (reveals + 1)
 
+    def at_size(self, num_customers: int | None = None, num_vehicles: int | None = None):
+        """This distribution at one fixed size: N customers and M vehicles (default: the
+        buffers'), every instance at that size (no size ranges), full neighbour buffers
+        (K1 = M-1, K2 = N): what an evaluation at one size draws from."""
+        n = self.num_customers if num_customers is None else num_customers
+        m = self.num_vehicles if num_vehicles is None else num_vehicles
+        return dataclasses.replace(
+            self,
+            num_customers=n,
+            num_vehicles=m,
+            max_k1=None,
+            max_k2=None,
+            num_customers_range=None,
+            num_vehicles_range=None,
+            fleet_ratio_range=None,
+        )
+
     @property
     def mixed_sizes(self) -> bool:
         """Instances draw their own number of customers or vehicles (padding)."""
-        return self.num_customers_range is not None or self.num_vehicles_range is not None
+        ranges = (self.num_customers_range, self.num_vehicles_range, self.fleet_ratio_range)
+        return any(r is not None for r in ranges)
 
     @property
     def fleet_factors(self) -> tuple[float, ...]:

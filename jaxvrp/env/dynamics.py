@@ -12,6 +12,7 @@ from jaxvrp.env.generator import generate_instance
 from jaxvrp.env.observation import (
     SELECTION_METHODS,
     build_observation,
+    node_order_observation,
     node_position,
     squared_norm,
 )
@@ -32,7 +33,8 @@ class VRPTW:
       clock, the depot, its k2 nearest PENDING customers [K2, 8] and k1 nearest other
       vehicles [K1, 5], nearest first, with `customer_nodes [K2]`, `vehicle_ids [K1]`,
       their masks and `action_mask [1+K2]` (slot 0 = depot, always valid). The fully
-      observable view of the same state is `observe(state, M-1, N)`.
+      observable view of the same state is `observe(state, M-1, N)` (`observe_full`;
+      `observe_nodes` is the same view in node order, without a sort).
     - Action: a node, int32 scalar: 0 = depot, 1..N = customers. A node outside the
       action mask is executed as "depot" and flagged in `extras["invalid_action"]`.
     - Reward: +price for an on-time visit, -penalty for a late visit or an expired
@@ -165,6 +167,15 @@ class VRPTW:
     def observe_full(self, state: State) -> Observation:
         """The fully observable (expert / critic) view: k1 = M-1, k2 = N."""
         return self.observe(state, self.config.num_vehicles - 1, self.config.num_customers)
+
+    def observe_nodes(self, state: State) -> Observation:
+        """The fully observable view with its slots in node order, not by distance:
+        customer slot j-1 holds node j while it is PENDING (empty otherwise), vehicle
+        slot i the i-th other vehicle by index. The slots of `observe_full`, permuted,
+        built without a sort in O(N + M): the view the FO expert and the centralized
+        critic read (both policy variants are equivariant to slot order, so they give
+        it the distribution over nodes they give `observe_full`)."""
+        return node_order_observation(state)
 
     def check_k(self, k1, k2) -> None:
         """Raises `ValueError` unless concrete k1 (scalar or array) lie in [0, K1] and

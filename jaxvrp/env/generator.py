@@ -17,7 +17,8 @@ def generate_instance(config: EnvConfig, key: jax.Array) -> Instance:
     for every (vehicle, destination node) pair, so `step` needs no randomness. With
     `num_customers_range` / `num_vehicles_range` the instance's own sizes n, m are drawn
     too (discrete uniforms; the rows beyond them are padding, drawn like the rest and
-    never read); without, the sizes are left None (the whole buffers).
+    never read), with `fleet_ratio_range` m = round(r n) for a uniform r; without, the
+    sizes are left None (the whole buffers).
     """
     n, m, h, v = config.num_customers, config.num_vehicles, config.horizon, config.mean_speed
     keys = jax.random.split(key, 10)
@@ -34,6 +35,12 @@ def generate_instance(config: EnvConfig, key: jax.Array) -> Instance:
     ):
         if r is not None:
             sizes[name] = jax.random.randint(k, (), r[0], r[1] + 1).astype(jnp.int32)
+    if config.fleet_ratio_range is not None:
+        lo, hi = config.fleet_ratio_range
+        ratio = jax.random.uniform(jax.random.fold_in(key, 2), (), jnp.float32, lo, hi)
+        own_n = sizes.get("num_customers", n)
+        fleet = jnp.round(ratio * own_n).astype(jnp.int32)
+        sizes["num_vehicles"] = jnp.clip(fleet, 1, m)
     grid = config.grid_size
     depot_xy = jax.random.randint(keys[0], (2,), 0, grid + 1).astype(jnp.float32)
     customer_xy = jax.random.randint(keys[1], (n, 2), 0, grid + 1).astype(jnp.float32)

@@ -107,6 +107,60 @@ def _take_rows(table: jax.Array, ids: jax.Array) -> jax.Array:
     return jnp.where((ids > 0)[:, None], rows, 0.0)
 
 
+def _customer_table(state: State, pos: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(features [N, 8] of every customer relative to `pos` and to now, squared
+    distances [N])."""
+    inst, t = state.instance, state.time
+    rel = inst.customer_xy - pos  # [N, 2]
+    sq = squared_norm(rel)
+    table = jnp.concatenate(
+        [
+            rel,
+            jnp.sqrt(sq)[:, None],
+            (inst.ready - t)[:, None],
+            (inst.due - t)[:, None],
+            inst.service[:, None],
+            inst.has_tw.astype(jnp.float32)[:, None],
+            inst.price[:, None],
+        ],
+        axis=1,
+    )
+    return table, sq
+
+
+def _vehicle_table(state: State, pos: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(features [M, 5] of every vehicle relative to `pos` and to now, squared
+    distances [M])."""
+    vrel = node_position(state.instance, state.vehicle_node) - pos  # [M, 2]
+    vsq = squared_norm(vrel)
+    table = jnp.concatenate(
+        [
+            vrel,
+            jnp.sqrt(vsq)[:, None],
+            (state.vehicle_avail - state.time)[:, None],
+            state.vehicle_done.astype(jnp.float32)[:, None],
+        ],
+        axis=1,
+    )
+    return table, vsq
+
+
+def _observation(state, pos, customer_features, cust_ids, vehicle_features, veh_ids, veh_mask):
+    depot_rel = state.instance.depot_xy - pos
+    return Observation(
+        self_features=jnp.stack([pos[0], pos[1], state.time]),
+        depot_features=jnp.concatenate([depot_rel, jnp.sqrt(squared_norm(depot_rel))[None]]),
+        customer_features=customer_features,
+        customer_nodes=cust_ids,
+        customer_mask=cust_ids > 0,
+        action_mask=jnp.concatenate([jnp.ones((1,), bool), cust_ids > 0]),
+        vehicle_features=vehicle_features,
+        vehicle_ids=veh_ids,
+        vehicle_mask=veh_mask,
+        vehicle=state.vehicle,
+    )
+
+
 def build_observation(
     state: State,
     k1: jax.Array,
@@ -120,56 +174,51 @@ def build_observation(
     padding customers are never PENDING and padding vehicles are never candidates, so a
     k above the instance's own size leaves the extra slots empty. `method`: of
     `nearest_slots` (None: by the sizes)."""
-    inst = state.instance
-    t = state.time
     v = state.vehicle
-    pos = node_position(inst, state.vehicle_node[v])  # [2]
-
+    pos = node_position(state.instance, state.vehicle_node[v])  # [2]
     # Customers: the k2 nearest PENDING ones.
-    rel = inst.customer_xy - pos  # [N, 2]
-    sq = squared_norm(rel)
+    table, sq = _customer_table(state, pos)
     cust_ids = nearest_slots(sq, state.status == PENDING, k2, max_k2, method)  # = node ids
-    table = jnp.concatenate(
-        [
-            rel,
-            jnp.sqrt(sq)[:, None],
-            (inst.ready - t)[:, None],
-            (inst.due - t)[:, None],
-            inst.service[:, None],
-            inst.has_tw.astype(jnp.float32)[:, None],
-            inst.price[:, None],
-        ],
-        axis=1,
-    )  # [N, 8]
-    customer_features = _take_rows(table, cust_ids)
-
     # Vehicles: the k1 nearest others, done ones included.
+    vtable, vsq = _vehicle_table(state, pos)
     m = state.vehicle_node.shape[0]
-    vrel = node_position(inst, state.vehicle_node) - pos  # [M, 2]
-    vsq = squared_norm(vrel)
-    others = (jnp.arange(m) != v) & present_vehicles(inst)
+    others = (jnp.arange(m) != v) & present_vehicles(state.instance)
     veh_ids = nearest_slots(vsq, others, k1, max_k1, method)
-    vtable = jnp.concatenate(
-        [
-            vrel,
-            jnp.sqrt(vsq)[:, None],
-            (state.vehicle_avail - t)[:, None],
-            state.vehicle_done.astype(jnp.float32)[:, None],
-        ],
-        axis=1,
-    )  # [M, 5]
-    vehicle_features = _take_rows(vtable, veh_ids)
+    return _observation(
+        state,
+        pos,
+        _take_rows(table, cust_ids),
+        cust_ids,
+        _take_rows(vtable, veh_ids),
+        jnp.maximum(veh_ids - 1, 0),
+        veh_ids > 0,
+    )
 
-    depot_rel = inst.depot_xy - pos
-    return Observation(
-        self_features=jnp.stack([pos[0], pos[1], t]),
-        depot_features=jnp.concatenate([depot_rel, jnp.sqrt(squared_norm(depot_rel))[None]]),
-        customer_features=customer_features,
-        customer_nodes=cust_ids,
-        customer_mask=cust_ids > 0,
-        action_mask=jnp.concatenate([jnp.ones((1,), bool), cust_ids > 0]),
-        vehicle_features=vehicle_features,
-        vehicle_ids=jnp.maximum(veh_ids - 1, 0),
-        vehicle_mask=veh_ids > 0,
-        vehicle=v,
+
+def node_order_observation(state: State) -> Observation:
+    """The fully observable view with its slots in node order instead of by distance:
+    customer slot j-1 holds node j while it is PENDING (empty otherwise), vehicle slot i
+    the i-th other vehicle by index (the acting one left out, padding vehicles empty).
+    The same slots as `build_observation(state, M-1, N, M-1, N)`, permuted, with no
+    sort: O(N + M). A policy that is equivariant to slot permutations (both variants
+    are) gives it the same distribution over nodes."""
+    v = state.vehicle
+    pos = node_position(state.instance, state.vehicle_node[v])
+    table, _ = _customer_table(state, pos)
+    n = table.shape[0]
+    pending = state.status == PENDING
+    cust_ids = jnp.where(pending, jnp.arange(1, n + 1, dtype=jnp.int32), 0)
+    vtable, _ = _vehicle_table(state, pos)
+    m = vtable.shape[0]
+    others = jnp.arange(m - 1, dtype=jnp.int32)
+    others = jnp.where(others < v, others, others + 1)  # every index but v's, in order
+    veh_mask = present_vehicles(state.instance)[others]
+    return _observation(
+        state,
+        pos,
+        jnp.where(pending[:, None], table, 0.0),
+        cust_ids,
+        jnp.where(veh_mask[:, None], vtable[others], 0.0),
+        jnp.where(veh_mask, others, 0),
+        veh_mask,
     )

@@ -49,6 +49,10 @@ class Trajectory(NamedTuple):
     info: Any  # [T, ...] pytree returned by the policy; zeros after the end
     observation: Observation | None  # [T, ...] the acting vehicle's view, if recorded
     full_observation: Observation | None  # [T, ...] the FO view, if recorded
+    # [T, ...] the state at the decision with its instance left out (None), if recorded:
+    # the FO view of every decision at O(N + M) per step instead of observe_full's
+    # O(N) slots of features (rebuilt from it by `VRPTW.observe_nodes`)
+    state: State | None
 
 
 def rollout(
@@ -62,6 +66,7 @@ def rollout(
     num_steps: int | None = None,
     record_observations: bool = False,
     record_full_observations: bool = False,
+    record_states: bool = False,
 ) -> tuple[State, TimeStep, Trajectory]:
     """Runs a batch of episodes for `num_steps` decisions (default `env.max_steps`).
 
@@ -72,7 +77,9 @@ def rollout(
     every episode of the batch has ended the remaining iterations skip the work (a
     batch-level `lax.cond`, so the result is the same, only cheaper). Consumes `key`.
     Returns the final state and timestep [B] and the trajectory [B, T]. Jit it at the
-    call site.
+    call site. `record_observations`, `record_full_observations`, `record_states`: the
+    trajectory keeps the acting vehicle's view, the FO view (`observe_full`), or the
+    state itself (without its instance) at every decision.
     """
     num_steps = env.max_steps if num_steps is None else num_steps
     batch = state.time.shape[0]
@@ -102,6 +109,7 @@ def rollout(
             info=info,
             observation=timestep.observation if record_observations else None,
             full_observation=env.observe_full(state) if record_full_observations else None,
+            state=state.replace(instance=None) if record_states else None,
         )
         return (next_state, next_timestep, carry), record
 
@@ -125,6 +133,7 @@ def rollout(
             full_observation=(
                 jax.vmap(env.observe_full)(state) if record_full_observations else None
             ),
+            state=state.replace(instance=None) if record_states else None,
         )
         timestep = timestep.replace(
             reward=jnp.zeros_like(timestep.reward),

@@ -191,12 +191,8 @@ def k_sweep(
             results.append(sweep_set(plan, name, cfg, instances, grid, config.hindsight_time(0)))
         return merge_results(results)
     base = env_config if env_config is not None else read_config(run_path(plan.runs[0])).env
-    base = dataclasses.replace(base, num_customers_range=None, num_vehicles_range=None)
     for i, size in enumerate(config.sizes):
-        cfg = dataclasses.replace(
-            base, num_customers=size, num_vehicles=config.fleet(i, base.num_vehicles),
-            max_k1=None, max_k2=None,
-        )  # fmt: skip
+        cfg = base.at_size(size, config.fleet(i, base.num_vehicles))
         grid = _grid(config, cfg, f"N = {size}")
         instances = fixed_instances(cfg, config.instances, config.seed)
         name = f"N={size}, M={cfg.num_vehicles}"

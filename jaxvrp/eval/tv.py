@@ -50,7 +50,7 @@ class CompareWithExpert:
     def __call__(self, key, state, timestep, carry):
         po_carry, expert_cache = carry
         node, info, po_carry = self.policy(key, state, timestep, po_carry)
-        full = VRPTW(self.expert.env_config).observe_full(state)
+        full = VRPTW(self.expert.env_config).observe_nodes(state)
         expert_logits, _ = self.expert.apply_cached(self.expert_params, expert_cache, full)
         num_nodes = state.status.shape[0] + 1
         p = node_probabilities(info["logits"], info["nodes"], num_nodes)

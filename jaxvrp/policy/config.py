@@ -42,6 +42,12 @@ class ModelConfig:
         multiply-add forms, which are not matrix products, stay float32). Parameters,
         optimiser states, layer norms, softmaxes and the logits stay float32, so a
         checkpoint loads under either setting.
+      depot_guard: the logits refuse the depot (`finfo.min`) to a vehicle at the depot
+        while a customer it observes can be reached before its due time at the mean
+        speed (`jaxvrp.policy.masks`): in a static instance "depot at the depot" ends
+        the vehicle's day, and no policy should end it with work in sight. A mask on the
+        outputs, not a parameter, so it can be switched on or off for any trained
+        policy; on by default in training and evaluation.
     """
 
     variant: str = "auto"
@@ -53,6 +59,7 @@ class ModelConfig:
     clip: float = 10.0
     share_value: bool = True
     matmul_dtype: str = "float32"
+    depot_guard: bool = True
 
     def __post_init__(self) -> None:
         v = self.variant
@@ -64,8 +71,9 @@ class ModelConfig:
         _check_model(d % h == 0, "num_heads", f"a divisor of embed_dim={d}", h)
         c = self.clip
         _check_model(is_finite(c) and c > 0, "clip", "a finite number > 0", c)
-        s = self.share_value
-        _check_model(isinstance(s, bool), "share_value", "a bool", s)
+        for name in ("share_value", "depot_guard"):
+            s = getattr(self, name)
+            _check_model(isinstance(s, bool), name, "a bool", s)
         v = self.matmul_dtype
         _check_model(v in MATMUL_DTYPES, "matmul_dtype", f"one of {MATMUL_DTYPES}", v)
 

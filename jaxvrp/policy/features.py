@@ -66,6 +66,12 @@ def vehicle_inputs(obs: Observation, s: Scales) -> jax.Array:
     return f / scale
 
 
+def shared_inputs(obs: Observation, s: Scales) -> tuple[jax.Array, ...]:
+    """(self [6], depot [3], vehicles [K1, 5], vehicle mask [K1]): the inputs of both
+    variants besides the customers."""
+    return self_inputs(obs, s), depot_inputs(obs, s), vehicle_inputs(obs, s), obs.vehicle_mask
+
+
 def _dynamic(dx, dy, dist, ready_rel, due_rel, s: Scales) -> jax.Array:
     travel = dist / s.speed
     slack = due_rel - travel
@@ -121,10 +127,3 @@ def dynamic_in_node_order(
     rel = customer_xy - obs.self_features[:2]
     dist = jnp.sqrt(squared_norm(rel))
     return _dynamic(rel[:, 0], rel[:, 1], dist, ready - t, due - t, s)
-
-
-def node_mask(obs: Observation, num_customers: int) -> jax.Array:
-    """[N] bool: customer node j (row j-1) is in one of the observation's filled slots."""
-    nodes = jnp.arange(1, num_customers + 1)
-    hit = (obs.customer_nodes[:, None] == nodes[None, :]) & obs.customer_mask[:, None]
-    return jnp.any(hit, axis=0)

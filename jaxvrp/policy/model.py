@@ -28,7 +28,7 @@ from jaxvrp.env.dynamics import VRPTW
 from jaxvrp.env.types import Instance, Observation, State, TimeStep
 from jaxvrp.policy.config import ModelConfig
 from jaxvrp.policy.features import Scales
-from jaxvrp.policy.networks import EpisodeCache, PolicyNetwork
+from jaxvrp.policy.network import EpisodeCache, PolicyNetwork
 
 Params = Any  # a plain nested dict of float32 arrays
 
@@ -105,12 +105,19 @@ class PolicyModel:
         remat: bool = True,
         shards: int = 1,
     ) -> tuple[jax.Array, jax.Array]:
-        """(logits [B, T, 1+K2], values [B, T]) of a batch of recorded episodes:
+        """(logits [B, T, A], values [B, T]) of a batch of recorded episodes:
         `instances` [B], `observations` [B, T, ...] (e.g. `Trajectory.observation`),
         `valid` [B, T] (default: all) marking the live decisions. With
-        `critic_observations` [B, T, ...] (another view of the same states, e.g.
-        `Trajectory.full_observation`), the values are those of the centralized critic on
-        that view, computed in the same pass as the logits (stage 2 of SPEC section 5).
+        `critic_observations` [B, T, ...] (another view of the same states), the values
+        are those of the centralized critic on that view, computed in the same pass as
+        the logits (stage 2 of SPEC section 5).
+
+        Either view may be given as the recorded states instead (`Trajectory.state`,
+        [B, T, ...] without their instance): each decision then reads the FO view of its
+        state in node order (`VRPTW.observe_nodes`), built in the pass from the state
+        and the instance, so a rollout need not store N slots of features per decision.
+        Logits over a view of K2 slots have A = 1+K2; over a state's node-order view
+        A = 1+N, slot j = node j (the depot at 0).
 
         Only live decisions cost: the episodes are sorted by their number of live
         decisions and split into groups of `group` (a divisor of B; else one group);
@@ -126,8 +133,7 @@ class PolicyModel:
         leaves its device (a global sort would gather the whole batch onto each). The
         outputs at live decisions do not depend on S.
         """
-        t = observations.action_mask.shape[1]
-        b = observations.action_mask.shape[0]
+        b, t = valid.shape if valid is not None else _batch_and_steps(observations)
         if not (isinstance(shards, int) and shards >= 1 and b % shards == 0):
             raise ValueError(f"shards must be an int >= 1 dividing the batch {b}; got {shards!r}")
         valid = jnp.ones((b, t), bool) if valid is None else valid
@@ -151,25 +157,28 @@ class PolicyModel:
         net = self._network(matmul=True)
         variables = {"params": params}
 
-        def decode(cache, views):
-            obs, critic_obs = views
+        def decode(cache, instance, views):
+            obs, critic_obs = (self._observations(instance, v) for v in views)
             if critic_obs is None:
                 return net.apply(variables, cache, obs, method=PolicyNetwork.decode_many)
             return net.apply(variables, cache, obs, critic_obs, method=PolicyNetwork.decode_pair)
 
-        batched = jax.vmap(jax.vmap(decode))  # [S, G] caches, [S, G, chunk] observations
+        batched = jax.vmap(jax.vmap(decode))  # [S, G] caches and instances, [S, G, chunk] views
         encode = jax.vmap(jax.vmap(lambda i: net.apply(variables, i, method=PolicyNetwork.encode)))
 
         def run_group(args):
             insts, views, longest = args  # [S, G], [nC, S, G, chunk, ...], [] (over S)
             caches = encode(insts)
-            shapes = jax.eval_shape(batched, caches, jax.tree.map(lambda x: x[0], views))
+            first = jax.tree.map(lambda x: x[0], views)
+            shapes = jax.eval_shape(batched, caches, insts, first)
 
             def skip(caches, part):
                 return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
             def run(i, part):
-                return jax.lax.cond(i * chunk < longest, batched, skip, caches, part)
+                return jax.lax.cond(
+                    i * chunk < longest, lambda c, p: batched(c, insts, p), skip, caches, part
+                )
 
             # Rematerialise the whole chunk, `cond` included, with the group's caches
             # closed over: they stay loop-invariant residuals of the map (a checkpoint
@@ -205,8 +214,22 @@ class PolicyModel:
         logits, values = jax.tree.map(unsort, out)
         return logits[:, :t], values[:, :t]
 
+    def _observations(self, instance: Instance, view):
+        """T observations [T, ...] of a view of one episode: the view itself, or for
+        recorded states [T, ...] (instance None) their FO views in node order."""
+        if not isinstance(view, State):
+            return view
+        env = VRPTW(self.env_config)
+        return jax.vmap(lambda s: env.observe_nodes(s.replace(instance=instance)))(view)
+
     def num_params(self, params: Params) -> int:
         return sum(int(x.size) for x in jax.tree.leaves(params))
+
+
+def _batch_and_steps(view) -> tuple[int, int]:
+    """(B, T) of a recorded view [B, T, ...] (an `Observation` or a `State`)."""
+    leaf = view.action_mask if isinstance(view, Observation) else view.time
+    return leaf.shape[0], leaf.shape[1]
 
 
 def make_policy(
@@ -247,11 +270,11 @@ class ModelPolicy:
     """A `jaxvrp.env.rollout` policy driven by a `PolicyModel`.
 
     `view="po"` reads `timestep.observation` only (the PO policy); `view="fo"` reads
-    `env.observe_full(state)` (the FO expert). `greedy` takes the argmax instead of a
-    sample. `info` per decision: `log_prob` [] of the chosen slot, `slot` [], `value` [],
-    and with `record_logits` the `logits` [1+K2] and their `nodes` [1+K2] (the
-    slot-to-node map) that training needs. Its carry is the per-episode cache: start a
-    rollout with `carry=policy.init_carry(state)`.
+    `env.observe_nodes(state)` (the FO expert: the FO view in node order, no sort).
+    `greedy` takes the argmax instead of a sample. `info` per decision: `log_prob` []
+    of the chosen slot, `slot` [], `value` [], and with `record_logits` the `logits`
+    [1+K2] and their `nodes` [1+K2] (the slot-to-node map) that training needs. Its
+    carry is the per-episode cache: start a rollout with `carry=policy.init_carry(state)`.
     """
 
     model: PolicyModel
@@ -271,7 +294,7 @@ class ModelPolicy:
     def observation(self, state: State, timestep: TimeStep) -> Observation:
         if self.view == "po":
             return timestep.observation
-        return VRPTW(self.model.env_config).observe_full(state)
+        return VRPTW(self.model.env_config).observe_nodes(state)
 
     def __call__(self, key: jax.Array, state: State, timestep: TimeStep, carry: Any):
         with jax.named_scope("observation"):

@@ -17,9 +17,16 @@ LR_SCHEDULES = ("constant", "linear", "cosine")
 PRESETS = ("cpu", "paper")
 # Fields added after run directories were first written, with the value that older runs
 # used without naming it: a stored config that lacks one of them still loads, as it ran.
-ADDED_FIELDS: dict[str, Any] = {"lr_schedule": "constant", "num_devices": 1}
-ADDED_MODEL_FIELDS: dict[str, Any] = {"matmul_dtype": "float32"}
-ADDED_ENV_FIELDS: dict[str, Any] = {"num_customers_range": None, "num_vehicles_range": None}
+ADDED_FIELDS: dict[str, Any] = {"lr_schedule": "constant", "num_devices": 1, "init_from": None}
+# depot_guard is the exception: a mask on the outputs, not a parameter, so runs from
+# before it load with it on (the default of evaluation and of further training); a
+# config.json with "depot_guard": false plays one as it was trained.
+ADDED_MODEL_FIELDS: dict[str, Any] = {"matmul_dtype": "float32", "depot_guard": True}
+ADDED_ENV_FIELDS: dict[str, Any] = {
+    "num_customers_range": None,
+    "num_vehicles_range": None,
+    "fleet_ratio_range": None,
+}
 
 
 def _check(ok: bool, field: str, allowed: str, value: object) -> None:
@@ -77,6 +84,10 @@ class TrainConfig:
         paper's policy 2: k1 = M-1, k2 ~ U(min(10, N), N).
       init_from_expert: stage 2 starts from the expert's parameters instead of fresh
         ones (stage 2's model config must equal the expert's in any case).
+      init_from: a run directory (any stage) or the name of a shipped policy whose latest
+        parameters this run starts from instead of fresh ones (fine-tuning, e.g. on
+        other sizes; its model must equal this run's, `depot_guard` aside); run.json
+        records the checkpoint. None (default) = fresh parameters.
       seed: of the whole run (instances, k, actions, initial parameters).
     """
 
@@ -103,6 +114,7 @@ class TrainConfig:
     k1_range: tuple[int, int] | None = None
     k2_range: tuple[int, int] | None = None
     init_from_expert: bool = False
+    init_from: str | None = None
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -159,6 +171,10 @@ class TrainConfig:
                 _check(False, name, "None for stage 'expert' (it sees k1 = M-1, k2 = N)", r)
         if self.stage == "expert" and self.init_from_expert:
             _check(False, "init_from_expert", "False for stage 'expert'", True)
+        v = self.init_from
+        _check(v is None or (isinstance(v, str) and v != ""), "init_from", "None or a run", v)
+        if v is not None and self.init_from_expert:
+            _check(False, "init_from", "None when init_from_expert is set (one start)", v)
 
     # ------------------------------------------------------------------ derived
 

@@ -80,34 +80,35 @@ def policy_entropy(logits: jax.Array, action_mask: jax.Array, valid: jax.Array) 
     return masked_mean(ent, valid)
 
 
+def allowed(logits: jax.Array) -> jax.Array:
+    """[..., A] bool: the slots a policy may choose, those whose logits are not
+    `finfo.min` (the policy's action mask, depot guard included, as its logits carry
+    it)."""
+    return logits > jnp.finfo(logits.dtype).min
+
+
 def renormalised_expert(
-    expert_logits: jax.Array,
-    expert_nodes: jax.Array,
-    expert_mask: jax.Array,
-    po_nodes: jax.Array,
-    po_mask: jax.Array,
+    expert_logits: jax.Array, po_nodes: jax.Array, po_mask: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
     """(log mu~ [..., 1+K2], mass outside [...]): the expert's distribution over the PO
     action set, renormalised, and the probability mass it puts outside that set.
 
-    `expert_logits` [..., 1+N'] and `expert_mask` [..., 1+N'] are over the expert's (FO)
-    action slots, `expert_nodes` [..., N'] the node behind each of its customer slots;
-    `po_nodes` [..., K2] and `po_mask` [..., 1+K2] likewise for the PO view. Slot 0 is
-    the depot in both. The logits are matched by node (every valid PO slot holds a
-    pending customer, which the FO view holds too); masked PO slots get `finfo.min`
-    logits before the log-softmax, so their mu~ is exactly 0. A stop-gradient constant
-    (the expert is frozen).
+    `expert_logits` [..., 1+N] are over nodes (slot j = node j, the depot at 0, masked
+    nodes at `finfo.min`: the FO view in node order); `po_nodes` [..., K2] is the node
+    behind each PO customer slot and `po_mask` [..., 1+K2] the PO action mask (slot 0
+    the depot). The renormalised distribution needs only the expert's logits at the PO
+    nodes, gathered (its normaliser over every node cancels); masked PO slots get
+    `finfo.min` before the log-softmax, so their mu~ is exactly 0. Only the diagnostic
+    (the mass outside) reads every node. A stop-gradient constant (the expert is
+    frozen).
     """
     expert_logits = jax.lax.stop_gradient(expert_logits)
     fmin = jnp.finfo(expert_logits.dtype).min
-    zero = jnp.zeros_like(po_nodes[..., :1])
-    po = jnp.where(po_mask, jnp.concatenate([zero, po_nodes], -1), -1)
-    fo = jnp.where(expert_mask, jnp.concatenate([zero, expert_nodes], -1), -2)
-    match = po[..., :, None] == fo[..., None, :]  # [..., 1+K2, 1+N']
-    moved = jnp.sum(jnp.where(match, expert_logits[..., None, :], 0.0), axis=-1)
+    nodes = jnp.concatenate([jnp.zeros_like(po_nodes[..., :1]), po_nodes], -1)  # [..., 1+K2]
+    moved = jnp.take_along_axis(expert_logits, jnp.where(po_mask, nodes, 0), axis=-1)
     moved = jnp.where(po_mask, moved, fmin)
     log_in = jax.nn.logsumexp(moved, axis=-1)
-    log_all = jax.nn.logsumexp(jnp.where(expert_mask, expert_logits, fmin), axis=-1)
+    log_all = jax.nn.logsumexp(expert_logits, axis=-1)
     outside = jnp.clip(1.0 - jnp.exp(log_in - log_all), 0.0, 1.0)
     return jax.nn.log_softmax(moved, axis=-1), outside
 

@@ -30,6 +30,7 @@ import jax
 import numpy as np
 
 from jaxvrp import parallel
+from jaxvrp.policy.config import ModelConfig
 from jaxvrp.policy.model import PolicyModel
 from jaxvrp.train import checkpoint as ckpt
 from jaxvrp.train.config import TrainConfig
@@ -48,10 +49,14 @@ class Trainer:
     expert_params: Any = None  # the frozen expert (MACOPO) or the initial parameters
     expert_dir: Path | None = None
     expert_iteration: int | None = None  # the expert checkpoint loaded
+    init_params: Any = None  # the parameters of `config.init_from`, if set
+    init_dir: Path | None = None
+    init_iteration: int | None = None  # its checkpoint loaded
 
     def init_state(self) -> TrainState:
-        """The state before iteration 0, from `config.seed`."""
-        init_params = self.expert_params if self.config.init_from_expert else None
+        """The state before iteration 0, from `config.seed` (and the parameters it starts
+        from: the expert's with `init_from_expert`, those of `init_from`)."""
+        init_params = self.expert_params if self.config.init_from_expert else self.init_params
         return self.stage.init(jax.random.key(self.config.seed), init_params)
 
     def chunk_fn(self) -> Callable:
@@ -223,6 +228,11 @@ class Trainer:
         ckpt.write_json_atomic(out / ckpt.CONFIG_FILE, self.config.to_json())
         expert = None if self.expert_dir is None else str(self.expert_dir)
         info = ckpt.run_info(expert, self.expert_iteration)
+        if self.init_dir is not None:
+            info |= {
+                "init_from": str(self.init_dir.resolve()),
+                "init_iteration": self.init_iteration,
+            }
         ckpt.write_json_atomic(out / ckpt.RUN_FILE, json.dumps(info, indent=2))
         _truncate_metrics(out, 0)
 
@@ -273,8 +283,32 @@ def make_train(config: TrainConfig, expert_dir: str | os.PathLike | None = None)
     """A `Trainer` for `config`, everything checked before any compute: stage 2 loads
     the frozen expert from `expert_dir` (a stage-1 run directory or the name of a shipped
     expert, its latest complete checkpoint) and checks it matches (N, M, the rest of the
-    instance distribution, the model); `ValueError` names what is wrong."""
+    instance distribution, the model); with `config.init_from` the parameters to start
+    from are loaded and checked too; `ValueError` names what is wrong."""
     config = dataclasses.replace(config, model=config.model.resolved())
+    trainer = _trainer(config, expert_dir)
+    if config.init_from is None:
+        return trainer
+    start = ckpt.load_run(config.init_from)
+    if not same_parameters(start.config.model, config.model):
+        raise ValueError(
+            f"init_from {config.init_from}: its model ({start.config.model}) differs from "
+            f"this run's ({config.model}); a run starts only from parameters of its own model"
+        )
+    iteration = ckpt.latest_iteration(start.path)
+    return dataclasses.replace(
+        trainer, init_params=start.params, init_dir=start.path, init_iteration=iteration
+    )
+
+
+def same_parameters(a: ModelConfig, b: ModelConfig) -> bool:
+    """The two model configs hold the same parameters (they differ at most in
+    `depot_guard`, a mask on the outputs)."""
+    return dataclasses.replace(a, depot_guard=b.depot_guard) == b
+
+
+def _trainer(config: TrainConfig, expert_dir: str | os.PathLike | None) -> Trainer:
+    """`make_train` without `init_from`: the stage and its expert, checked."""
     parallel.check_device_count(config.num_devices)
     needs_expert = config.stage == "macopo" or config.init_from_expert
     if not needs_expert:
@@ -309,7 +343,7 @@ def make_train(config: TrainConfig, expert_dir: str | os.PathLike | None = None)
             f"M={expert_config.env.num_vehicles}; this run: N={config.env.num_customers}, "
             f"M={config.env.num_vehicles})"
         )
-    if expert_config.model != config.model:
+    if not same_parameters(expert_config.model, config.model):
         diff = [
             f.name
             for f in dataclasses.fields(config.model)

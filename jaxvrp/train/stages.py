@@ -4,12 +4,17 @@ backward of the loss through `PolicyModel.apply_batch`, and the optimiser update
 the parameters and of log beta1 (SPEC section 5).
 
 - stage 1 (`expert`): the actor and the critic on the FO view. Its episodes run with
-  k = (M-1, N), so the observation a vehicle gets from `step` *is* the FO view: the
-  rollout builds one observation per decision, not two.
-- stage 2 (`macopo`): the actor on the PO view (k1, k2 drawn per instance), the
-  centralized critic on the FO view of the same states (one `apply_batch` pass), the
-  expert on the FO view, its distribution renormalised over the PO action set.
+  k = (M-1, N) and the expert acts on the FO view in node order (`VRPTW.observe_nodes`);
+  its log-probabilities are over nodes (the logits' slot j is node j).
+- stage 2 (`macopo`): the actor on the PO view (k1, k2 drawn per instance, its own
+  K2 slots), the centralized critic on the FO view of the same states (one
+  `apply_batch` pass), the expert on the FO view, its distribution renormalised over
+  the PO action set from its logits at the PO nodes.
 - `mapg`: stage 2 with beta1 = 0: no expert forward and no beta1 update.
+
+The FO view of every decision is rebuilt in the training pass from the recorded states
+(`Trajectory.state`: O(N + M) numbers per decision), never stored as N slots of
+features.
 """
 
 from __future__ import annotations
@@ -115,7 +120,8 @@ class Stage:
         k1, k2 = parallel.constrain_batch(self.sample_ks(k_ks), mesh)
         keys = parallel.constrain_batch(jax.random.split(k_reset, self.config.batch_size), mesh)
         states, timesteps = parallel.constrain_batch(jax.vmap(env.reset)(keys, k1, k2), mesh)
-        policy = ModelPolicy(self.model, params, view="po", record_logits=False)
+        view = "po" if stage2 else "fo"
+        policy = ModelPolicy(self.model, params, view=view, record_logits=False)
         final, _, traj = rollout(
             env,
             policy,
@@ -123,52 +129,51 @@ class Stage:
             states,
             timesteps,
             policy.init_carry(states),
-            record_observations=True,
-            record_full_observations=stage2,
+            record_observations=stage2,
+            record_states=True,
         )
         return states, final, traj
 
     def expert_log_probs(self, expert_params: Params, instances, traj):
-        """(log mu~ [B, T, 1+K2], mass outside the PO set [B, T]) of the frozen expert."""
+        """(log mu~ [B, T, 1+K2], mass outside the PO set [B, T]) of the frozen expert,
+        from its logits over the nodes of the FO view of the recorded states."""
         if self.expert is None:
             raise ValueError("stage 'macopo' needs the expert's model (Stage.create(..., expert))")
-        full = traj.full_observation
         expert_logits, _ = self.expert.apply_batch(
-            expert_params, instances, full, traj.valid, remat=False,
+            expert_params, instances, traj.state, traj.valid, remat=False,
             shards=self.config.num_devices,
         )  # fmt: skip
-        return losses.renormalised_expert(
-            expert_logits,
-            full.customer_nodes,
-            full.action_mask,
-            traj.observation.customer_nodes,
-            traj.observation.action_mask,
-        )
+        obs = traj.observation  # the expert's logits are over nodes: [B, T, 1+N]
+        return losses.renormalised_expert(expert_logits, obs.customer_nodes, obs.action_mask)
 
     def loss(self, params, instances, traj, log_mu, beta1):
         """The stage's loss of one batch (beta1 a constant; `log_mu` None without an
         expert): (loss, metrics)."""
         cfg = self.config
-        valid, obs = traj.valid, traj.observation
-        critic_obs = None if cfg.stage == "expert" else traj.full_observation
+        valid = traj.valid
+        if cfg.stage == "expert":  # the FO view of the states, logits over nodes
+            view, critic_view, chosen = traj.state, None, traj.action
+        else:  # the PO view's slots; the critic on the FO view of the states
+            view, critic_view, chosen = traj.observation, traj.state, traj.info["slot"]
         logits, values = self.model.apply_batch(
-            params, instances, obs, valid, critic_observations=critic_obs,
+            params, instances, view, valid, critic_observations=critic_view,
             shards=cfg.num_devices,
         )  # fmt: skip
+        allowed = losses.allowed(logits)
         returns = losses.reward_to_go(traj.reward, valid, cfg.discount)
         adv = losses.advantages(returns, cfg.return_scale * values, valid)
         if cfg.normalize_advantages:
             adv = losses.normalize(adv, valid)
-        log_prob = losses.chosen_log_prob(logits, traj.info["slot"])
+        log_prob = losses.chosen_log_prob(logits, chosen)
         pg, metrics = losses.policy_gradient_loss(log_prob, adv, valid)
         vl, m = losses.value_loss(values, returns / cfg.return_scale, valid)
         metrics |= m
         loss = pg + cfg.beta2 * vl
         if log_mu is not None:
-            ce, m = losses.cross_observability_divergence(logits, obs.action_mask, log_mu, valid)
+            ce, m = losses.cross_observability_divergence(logits, allowed, log_mu, valid)
             metrics |= m
             loss = loss + beta1 * ce
-        metrics["entropy"] = losses.policy_entropy(logits, obs.action_mask, valid)
+        metrics["entropy"] = losses.policy_entropy(logits, allowed, valid)
         metrics["loss"] = loss
         return loss, metrics
 
