@@ -5,8 +5,11 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -216,3 +219,17 @@ def markdown_table(headers: list[str], rows: list[list]) -> str:
     lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
     lines += ["| " + " | ".join(fmt(x) for x in row) + " |" for row in rows]
     return "\n".join(lines)
+
+
+def baseline_package(src: Path) -> str:
+    """A copy of `src`/jaxvrp importable as `jaxvrp_base` (imports rewritten)."""
+    root = Path(tempfile.mkdtemp(prefix="jaxvrp_base_"))
+    dst = root / "jaxvrp_base"
+    shutil.copytree(src / "jaxvrp", dst, ignore=shutil.ignore_patterns("policies"))
+    for f in dst.rglob("*.py"):
+        text = f.read_text()
+        text = re.sub(r"\bjaxvrp\.", "jaxvrp_base.", text)
+        text = re.sub(r"from jaxvrp import", "from jaxvrp_base import", text)
+        f.write_text(text)
+    sys.path.insert(0, str(root))
+    return "jaxvrp_base"

@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine_info, markdown_table, write_results
+from common import baseline_package, machine_info, markdown_table, write_results
 
 N, M, PO_K2 = 50, 10, 20
 MODELS = ("small", "cpu", "default")
@@ -45,20 +45,6 @@ MODELS = ("small", "cpu", "default")
 
 def _log(msg: str) -> None:
     print(f"[decision_path] {msg}", file=sys.stderr, flush=True)
-
-
-def baseline_package(src: Path) -> str:
-    """A copy of `src`/jaxvrp importable as `jaxvrp_base` (imports rewritten)."""
-    root = Path(tempfile.mkdtemp(prefix="jaxvrp_base_"))
-    dst = root / "jaxvrp_base"
-    shutil.copytree(src / "jaxvrp", dst, ignore=shutil.ignore_patterns("policies"))
-    for f in dst.rglob("*.py"):
-        text = f.read_text()
-        text = re.sub(r"\bjaxvrp\.", "jaxvrp_base.", text)
-        text = re.sub(r"from jaxvrp import", "from jaxvrp_base import", text)
-        f.write_text(text)
-    sys.path.insert(0, str(root))
-    return "jaxvrp_base"
 
 
 def build(pkg, view: str, policy: str, mode: str, batch: int):

@@ -65,10 +65,7 @@ def main() -> None:
 
         base = read_config(run_path(args.run)).env
         for i, n in enumerate(config.sizes):  # the sets of the sweep: its sizes and fleets
-            cfg = dataclasses.replace(
-                base, num_customers=n, num_vehicles=config.fleet(i, base.num_vehicles),
-                max_k1=None, max_k2=None, num_customers_range=None, num_vehicles_range=None,
-            )  # fmt: skip
+            cfg = base.at_size(n, config.fleet(i, base.num_vehicles))
             inst = fixed_instances(cfg, args.hindsight_instances, config.seed)
             t = time.perf_counter()
             hs = hindsight_reference(cfg, inst, args.hindsight_time, progress=False)

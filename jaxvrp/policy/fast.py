@@ -51,11 +51,19 @@ def head_read(w: jax.Array, values: jax.Array, matmul: bool, dtype=None) -> jax.
     return einsum("thc,hdc->thd", w, values, dtype)
 
 
-def row_scores(keys: jax.Array, q: jax.Array) -> jax.Array:
+def row_scores(keys: jax.Array, q: jax.Array, matmul: bool = False, dtype=None) -> jax.Array:
     """[T, H, C]: `head_scores` for keys one row per candidate and decision,
-    [T, C, H, dh] (the layout of gathered cache rows; a leading 1 shares them): dh fused
-    multiply-adds, with no transpose of the keys (a `jnp.sum` over dh is 14x slower on
-    XLA:CPU under vmap)."""
+    [T, C, H, dh] (the layout of gathered cache rows; a leading 1 shares them).
+
+    `matmul=False`: dh fused multiply-adds, with no transpose of the keys (a `jnp.sum`
+    over dh is 14x slower on XLA:CPU under vmap), the fastest form for the rollout's
+    single decision; `matmul=True`: an `einsum`, whose backward pass in the training
+    pass over many decisions is far cheaper than the unrolled form's (a stage-2
+    gradient at N = 50: 233 -> 129 us per decision on a 2-core CPU).
+    """
+    if matmul:
+        keys = jnp.broadcast_to(keys, (q.shape[0], *keys.shape[1:]))
+        return einsum("tchd,thd->thc", keys, q, dtype)
     out = keys[:, :, :, 0] * q[:, None, :, 0]  # dh fused multiply-adds, [T, C, H]
     for j in range(1, keys.shape[3]):
         out = out + keys[:, :, :, j] * q[:, None, :, j]
@@ -65,14 +73,15 @@ def row_scores(keys: jax.Array, q: jax.Array) -> jax.Array:
 UNROLL_CANDIDATES = 64  # `row_read` unrolls up to this many candidates
 
 
-def row_read(w: jax.Array, values: jax.Array) -> jax.Array:
+def row_read(w: jax.Array, values: jax.Array, matmul: bool = False, dtype=None) -> jax.Array:
     """[T, H, dh]: `head_read` for values one row per candidate and decision,
-    [T, C, H, dh]: C fused multiply-adds (on XLA:CPU at C = 20 under vmap 5x faster than
-    the batched matrix product and 60x than a `jnp.sum` over C), a matrix product above
-    `UNROLL_CANDIDATES`."""
-    if values.shape[1] > UNROLL_CANDIDATES:
+    [T, C, H, dh]. `matmul=False`: C fused multiply-adds (on XLA:CPU at C = 20 under
+    vmap 5x faster than the batched matrix product and 60x than a `jnp.sum` over C), a
+    matrix product above `UNROLL_CANDIDATES`; `matmul=True`: an `einsum` (see
+    `row_scores`)."""
+    if matmul or values.shape[1] > UNROLL_CANDIDATES:
         values = jnp.broadcast_to(values, (w.shape[0], *values.shape[1:]))
-        return jnp.einsum("thc,tchd->thd", w, values)
+        return einsum("thc,tchd->thd", w, values, dtype)
     out = w[:, :, 0, None] * values[:, 0]
     for c in range(1, values.shape[1]):
         out = out + w[:, :, c, None] * values[:, c]
@@ -184,7 +193,8 @@ class FastTrunk(nn.Module):
         scale = 1 / math.sqrt(dh)
         if rows:  # 2L (+1) x [T, C, D] -> [T, C, H, dh]
             table = [t.reshape(*t.shape[:2], h, dh) for t in table]
-            scores, read = row_scores, row_read
+            scores = functools.partial(row_scores, matmul=self.matmul, dtype=self.dtype)
+            read = functools.partial(row_read, matmul=self.matmul, dtype=self.dtype)
         else:
             scores = functools.partial(head_scores, matmul=self.matmul, dtype=self.dtype)
             read = functools.partial(head_read, matmul=self.matmul, dtype=self.dtype)

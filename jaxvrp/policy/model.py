@@ -100,7 +100,7 @@ class PolicyModel:
         observations: Observation,
         valid: jax.Array | None = None,
         critic_observations: Observation | None = None,
-        chunk: int = 16,
+        chunk: int | None = None,
         group: int = 128,
         remat: bool = True,
         shards: int = 1,
@@ -122,7 +122,8 @@ class PolicyModel:
         Only live decisions cost: the episodes are sorted by their number of live
         decisions and split into groups of `group` (a divisor of B; else one group);
         each group builds its per-episode caches, then runs its decisions in time
-        chunks of `chunk` steps, stopping after the chunk holding its longest episode's
+        chunks of `chunk` steps (default `auto_chunk(T)`: 16 for short episodes, up to
+        64 for long ones), stopping after the chunk holding its longest episode's
         last live decision. Outputs at steps that no chunk ran are 0; every live
         decision is computed. Differentiable (each chunk is rematerialised in the
         backward pass unless `remat=False`); jit it at the call site.
@@ -137,7 +138,7 @@ class PolicyModel:
         if not (isinstance(shards, int) and shards >= 1 and b % shards == 0):
             raise ValueError(f"shards must be an int >= 1 dividing the batch {b}; got {shards!r}")
         valid = jnp.ones((b, t), bool) if valid is None else valid
-        chunk = max(1, min(chunk, t))
+        chunk = max(1, min(auto_chunk(t) if chunk is None else chunk, t))
         part = b // shards  # episodes per shard
         group = group if 0 < group <= part and part % group == 0 else part
         groups = part // group
@@ -224,6 +225,15 @@ class PolicyModel:
 
     def num_params(self, params: Params) -> int:
         return sum(int(x.size) for x in jax.tree.leaves(params))
+
+
+def auto_chunk(steps: int) -> int:
+    """The time chunk of `apply_batch` for episodes of `steps` steps: 16, or steps / 40
+    for long episodes (at most 64). Every chunk pays a fixed price per episode (its
+    part of the gradient of the per-episode cache, O(N D), and its bookkeeping), so long
+    episodes, whose chunks are many and whose last chunk wastes little, take longer
+    ones."""
+    return min(64, max(16, steps // 40))
 
 
 def _batch_and_steps(view) -> tuple[int, int]:
