@@ -6,6 +6,7 @@
 #   bash benchmarks/scale_study.sh widths       # FO experts at N = 50, M = 5: width 32 / 64 / 128
 #   bash benchmarks/scale_study.sh experts      # FO experts at N = 100, M = 10 and on mixed sizes
 #   bash benchmarks/scale_study.sh mixed        # MACOPO PO policy on mixed sizes, k2 ~ U(10, 50)
+#   bash benchmarks/scale_study.sh mixed1k      # both fine-tuned on mixed sizes up to N = 1,000
 #   bash benchmarks/scale_study.sh transformer  # the transformer variant against fast, N = 20
 #   bash benchmarks/scale_study.sh pairs [m5|n100]  # MACOPO / MAPG at k2 = 20, three seeds, two settings
 #   bash benchmarks/scale_study.sh ablation     # MACOPO with beta1 held against the cross-entropy
@@ -56,6 +57,27 @@ experts() {
 mixed() {
   train "$RUNS/macopo-mixed-k2" --stage macopo --expert "$RUNS/expert-mixed" "${MIXED[@]}" \
     --k1-range 24 24 --k2-range 10 50 --seed 1 --iterations 500
+}
+
+# Mixed sizes up to 1,000 customers (buffers 1,000 / 250): n ~ U(20, 1000), the fleet
+# m = round(r n) with r ~ U(0.05, 0.25) (M from n/20 to n/4). Both runs start from the
+# mixed runs above, shipped as cpu-mixed-expert and cpu-mixed-macopo-k2 (trained on
+# n <= 100), and continue at batch 32 with a smaller, decaying step: an instance of
+# these costs about 40 times one at N = 50 on this CPU (benchmarks/size_costs.py), so
+# training from scratch does not fit a CPU budget. k1 ~ U(1, 24) and k2 ~ U(10, 50),
+# each clamped to the instance. The critic predicts R / 100 (returns reach several
+# hundred here): at the preset's R / 10 the value error (about 365 in the first chunk)
+# drowned the policy gradient under the global-norm clipping.
+MIXED1K=(--env.num-customers 1000 --env.num-vehicles 250 --env.num-customers-range 20 1000
+  --env.fleet-ratio-range 0.05 0.25 --batch-size 32 --learning-rate 3e-4 --return-scale 100
+  --chunk-iterations 5 --checkpoint-every 2)
+
+mixed1k() {
+  train "$RUNS/expert-mixed1k" --stage expert "${MIXED1K[@]}" --init-from cpu-mixed-expert \
+    --seed 0 --iterations "${EXPERT_ITERATIONS:-250}"
+  train "$RUNS/macopo-mixed1k-k2" --stage macopo --expert "$RUNS/expert-mixed1k" "${MIXED1K[@]}" \
+    --init-from cpu-mixed-macopo-k2 --k1-range 1 24 --k2-range 10 50 --seed 1 \
+    --iterations "${MACOPO_ITERATIONS:-250}"
 }
 
 # The same budget in instances for both variants at N = 20, M = 4: 400 x 256 = 102k
@@ -186,6 +208,7 @@ case "${1:-}" in
   widths) widths ;;
   experts) experts ;;
   mixed) mixed ;;
+  mixed1k) mixed1k ;;
   transformer) transformer ;;
   pairs) shift; pairs "$@" ;;
   ablation) ablation ;;
@@ -195,11 +218,11 @@ case "${1:-}" in
   evaluate-ablation) evaluate_ablation ;;
   evaluate-transformer) evaluate_transformer ;;
   all)
-    widths; experts; mixed; transformer; pairs; ablation
+    widths; experts; mixed; mixed1k; transformer; pairs; ablation
     evaluate_main; evaluate_pairs; evaluate_ablation; evaluate_transformer
     ;;
   *)
-    echo "usage: $0 widths|experts|mixed|transformer|pairs|ablation|evaluate[-main|-pairs|-ablation|-transformer]|all" >&2
+    echo "usage: $0 widths|experts|mixed|mixed1k|transformer|pairs|ablation|evaluate[-main|-pairs|-ablation|-transformer]|all" >&2
     exit 2
     ;;
 esac

@@ -1,8 +1,10 @@
 """Quickstart: train a small FO expert, then a MACOPO PO policy that sees its 20 nearest
-customers, and compare them with the hand-written heuristics on the same fixed
+customers, starting from the expert's parameters with a learning rate that decays to 0
+(cosine), and compare them with the hand-written heuristics on the same fixed
 instances (greedy decoding, 95% confidence intervals). Writes the runs, a results table
-and the training plots under --out (default `quickstart/`). About 5 to 10 minutes on a
-2-core CPU; rerunning it continues (or reuses) the runs already there.
+and the training plots under --out (default `quickstart/`). About 6 to 8 minutes on a
+2-core CPU (docs/getting-started.md gives the figures of three seeds); rerunning it
+continues (or reuses) the runs already there.
 
     python scripts/quickstart.py [--out DIR] [--expert-iterations N] [--po-iterations N]
 """
@@ -48,6 +50,8 @@ def main() -> None:
     make_train(expert_cfg).run(expert_dir, resume=True)
 
     print(f"[2/3] MACOPO PO policy, k2 = {PO_K2}: {args.po_iterations} iterations", flush=True)
+    # From the expert's parameters, the step size decaying to 0: the last updates of a
+    # short run no longer move the policy at the full step (docs/getting-started.md).
     po_cfg = TrainConfig.preset(
         "cpu",
         "macopo",
@@ -55,6 +59,8 @@ def main() -> None:
         k2_range=(PO_K2, PO_K2),
         seed=args.seed + 1,
         model=QUICK_MODEL,
+        init_from_expert=True,
+        lr_schedule="cosine",
     )
     make_train(po_cfg, expert_dir).run(po_dir, resume=True)
 

@@ -554,9 +554,14 @@ def test_episode_and_batch_paths_equal_apply_and_skip_ended_chunks(shared_model)
     states, tss = batch_reset(env, jax.random.key(28), 4, K1, K2)
     pol = make_greedy_policy(model, params)
     traj = model_rollout(
-        env, pol, 0, states, tss, record_observations=True, record_full_observations=True
-    )
+        env, pol, 0, states, tss, record_observations=True, record_full_observations=True,
+        record_states=True,
+    )  # fmt: skip
     obs, full, live = traj.observation, traj.full_observation, traj.valid  # [B, T, ...]
+    # The recorded states (instance left out) are the states the decisions were made in.
+    assert traj.state.instance is None
+    np.testing.assert_array_equal(traj.state.time, traj.time)
+    np.testing.assert_array_equal(traj.state.vehicle, traj.vehicle)
     # Each path is its own program, summing in its own order: float32 agreement to 1e-4
     # (seen 8e-5 relative with the suite's XLA optimisation level 0, conftest).
     per_step_fn = jax.jit(jax.vmap(jax.vmap(model.apply, in_axes=(None, 0)), in_axes=(None, 0)))
@@ -581,14 +586,30 @@ def test_episode_and_batch_paths_equal_apply_and_skip_ended_chunks(shared_model)
     np.testing.assert_allclose(logits[ran], per_step[0][ran], rtol=1e-4, atol=5e-5)
     np.testing.assert_allclose(values[ran], per_step[1][ran], rtol=1e-4, atol=5e-5)
 
-    # Stage 2 in one pass: the logits of the PO view, the values of the FO view.
+    # Stage 2 in one pass: the logits of the PO view, the values of the FO view, the
+    # latter rebuilt from the recorded states (in node order: the same values as the
+    # sorted observe_full's, to float rounding).
     def pair(p):
-        return model.apply_batch(p, states.instance, obs, live, critic_observations=full)
+        return model.apply_batch(p, states.instance, obs, live, critic_observations=traj.state)
 
     logits, values = jax.jit(pair)(params)
     live_np = np.asarray(live)
     np.testing.assert_allclose(logits[live_np], per_step[0][live_np], rtol=1e-4, atol=5e-5)
     np.testing.assert_allclose(values[live_np], per_step_full[1][live_np], rtol=1e-4, atol=5e-5)
+    # Stage 1's pass on the states: logits over nodes (slot j = node j), the FO view's
+    # logits moved from its slots onto their nodes.
+    node_logits, node_values = jax.jit(model.apply_batch)(params, states.instance, traj.state, live)
+    chex.assert_shape(node_logits, (*live.shape, 1 + ENV.num_customers))
+    nodes = np.concatenate([np.zeros((*live.shape, 1), int), np.asarray(full.customer_nodes)], -1)
+    moved = np.take_along_axis(np.asarray(node_logits), nodes, axis=-1)
+    filled = np.asarray(full.action_mask)
+    np.testing.assert_allclose(
+        moved[live_np][filled[live_np]], per_step_full[0][live_np][filled[live_np]],
+        rtol=1e-4, atol=5e-5,
+    )  # fmt: skip
+    np.testing.assert_allclose(
+        node_values[live_np], per_step_full[1][live_np], rtol=1e-4, atol=5e-5
+    )
 
     def loss(p):
         logits, values = pair(p)
