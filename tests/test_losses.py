@@ -180,3 +180,47 @@ def test_beta1_rises_above_the_target_and_falls_below(divergence, direction):
     # The divergence is a constant of the beta1 objective.
     g_div = jax.grad(lambda d: losses.beta1_loss(log_beta1, d, target)[0])(jnp.asarray(2.0))
     assert float(g_div) == 0.0
+
+
+def _old_renormalised_expert(expert_logits, expert_nodes, expert_mask, po_nodes, po_mask):
+    """The formula the gather replaced: every PO slot matched with every FO slot by node,
+    [..., 1+K2, 1+N'] per decision, on the expert's logits in FO slot order."""
+    fmin = jnp.finfo(expert_logits.dtype).min
+    zero = jnp.zeros_like(po_nodes[..., :1])
+    po = jnp.where(po_mask, jnp.concatenate([zero, po_nodes], -1), -1)
+    fo = jnp.where(expert_mask, jnp.concatenate([zero, expert_nodes], -1), -2)
+    match = po[..., :, None] == fo[..., None, :]
+    moved = jnp.sum(jnp.where(match, expert_logits[..., None, :], 0.0), axis=-1)
+    moved = jnp.where(po_mask, moved, fmin)
+    log_in = jax.nn.logsumexp(moved, axis=-1)
+    log_all = jax.nn.logsumexp(jnp.where(expert_mask, expert_logits, fmin), axis=-1)
+    outside = jnp.clip(1.0 - jnp.exp(log_in - log_all), 0.0, 1.0)
+    return jax.nn.log_softmax(moved, axis=-1), outside
+
+
+def test_renormalised_expert_by_gather_equals_the_slot_matching_it_replaced():
+    """N = 1,000 customers, a PO view of K2 = 20 slots, 8 decisions: the expert's logits
+    over nodes, gathered at the PO nodes, give the distribution and the mass outside
+    that the old [1+K2, 1+N] matching gave on the same logits in FO slot order."""
+    n, k2, t = 1000, 20, 8
+    keys = jax.random.split(jax.random.key(7), 4)
+    pending = jax.random.bernoulli(keys[0], 0.6, (t, n))
+    raw = 3 * jax.random.normal(keys[1], (t, 1 + n))
+    node_valid = jnp.concatenate([jnp.ones((t, 1), bool), pending], -1)
+    node_logits = jnp.where(node_valid, raw, FMIN)  # [T, 1+N], slot j = node j
+    # The FO view's slots: the pending nodes in a random order (as sorted by distance).
+    order = jax.vmap(lambda k, p: jnp.argsort(jnp.where(p, jax.random.uniform(k, (n,)), 2.0)))(
+        jax.random.split(keys[2], t), pending
+    )
+    fo_nodes = jnp.where(jnp.take_along_axis(pending, order, -1), order + 1, 0)  # [T, N]
+    fo_mask = jnp.concatenate([jnp.ones((t, 1), bool), fo_nodes > 0], -1)
+    fo_logits = jnp.where(fo_mask, jnp.take_along_axis(node_logits, jnp.concatenate(
+        [jnp.zeros((t, 1), int), fo_nodes], -1), -1), FMIN)  # fmt: skip
+    # The PO view: the first K2 FO slots, the last few of them empty.
+    po_nodes = jnp.where(jnp.arange(k2) < k2 - 3, fo_nodes[:, :k2], 0)
+    po_mask = jnp.concatenate([jnp.ones((t, 1), bool), po_nodes > 0], -1)
+    new = jax.jit(losses.renormalised_expert)(node_logits, po_nodes, po_mask)
+    old = jax.jit(_old_renormalised_expert)(fo_logits, fo_nodes, fo_mask, po_nodes, po_mask)
+    np.testing.assert_allclose(jnp.exp(new[0]), jnp.exp(old[0]), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(new[1], old[1], rtol=1e-5, atol=1e-6)
+    assert bool(jnp.all(new[1] > 0.5))  # most of the expert's mass lies outside 17 slots
