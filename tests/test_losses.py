@@ -69,6 +69,15 @@ def test_normalized_advantages_have_zero_mean_unit_std_on_live_steps():
 
 # ---------------------------------------------------------------- the expert's guidance
 
+
+def renormalised(expert_logits, po_nodes, po_mask):
+    """`losses.renormalised_expert` from the expert's logits over nodes [..., 1+N]: its
+    logits gathered at the PO slots' nodes and the logsumexp of all of them (what
+    `PolicyModel.logits_at_nodes` computes inside its pass)."""
+    at = jnp.take_along_axis(expert_logits, losses.slot_node_ids(po_nodes, po_mask), axis=-1)
+    return losses.renormalised_expert(at, jax.nn.logsumexp(expert_logits, axis=-1), po_mask)
+
+
 # The FO expert's logits over nodes 0..4: the depot, nodes 1, 2, 3 with probabilities
 # 0.1, 0.3, 0.4, 0.2, node 4 masked (not pending). The PO view holds the depot, nodes 1
 # and 3, then two empty slots.
@@ -84,7 +93,7 @@ def _pi_logits():
 
 
 def test_renormalised_expert_moves_mass_by_node_and_reports_what_falls_outside():
-    log_mu, outside = losses.renormalised_expert(EXPERT_LOGITS, PO_NODES, PO_MASK)
+    log_mu, outside = renormalised(EXPERT_LOGITS, PO_NODES, PO_MASK)
     np.testing.assert_allclose(jnp.exp(log_mu), MU_TILDE, atol=1e-6)
     np.testing.assert_allclose(outside, 0.4, rtol=1e-5)  # node 2 is outside the PO view
     assert bool(jnp.all(jnp.exp(log_mu)[~PO_MASK] == 0))
@@ -92,7 +101,7 @@ def test_renormalised_expert_moves_mass_by_node_and_reports_what_falls_outside()
 
 
 def test_cross_entropy_and_kl_on_a_hand_computed_case():
-    log_mu, _ = losses.renormalised_expert(EXPERT_LOGITS, PO_NODES, PO_MASK)
+    log_mu, _ = renormalised(EXPERT_LOGITS, PO_NODES, PO_MASK)
     valid = jnp.array([True])
     ce, metrics = losses.cross_observability_divergence(
         _pi_logits()[None], PO_MASK[None], log_mu[None], valid
@@ -113,7 +122,7 @@ def test_cross_entropy_and_kl_on_a_hand_computed_case():
         lambda e: losses.cross_observability_divergence(
             _pi_logits()[None],
             PO_MASK[None],
-            losses.renormalised_expert(e, PO_NODES, PO_MASK)[0][None],
+            renormalised(e, PO_NODES, PO_MASK)[0][None],
             valid,
         )[0]
     )(EXPERT_LOGITS)
@@ -121,7 +130,7 @@ def test_cross_entropy_and_kl_on_a_hand_computed_case():
 
 
 def test_kl_is_zero_when_the_policy_equals_the_renormalised_expert():
-    log_mu, _ = losses.renormalised_expert(EXPERT_LOGITS, PO_NODES, PO_MASK)
+    log_mu, _ = renormalised(EXPERT_LOGITS, PO_NODES, PO_MASK)
     logits = jnp.where(PO_MASK, log_mu + 3.0, FMIN)  # same distribution, shifted logits
     _, m = losses.cross_observability_divergence(
         logits[None], PO_MASK[None], log_mu[None], jnp.array([True])
@@ -144,7 +153,7 @@ def test_fully_masked_rows_and_dead_steps_keep_losses_and_gradients_finite():
     values = jnp.array([0.2, 0.1, jnp.nan])
 
     def total(logits, values):
-        log_mu, outside = losses.renormalised_expert(expert, po_nodes, masks)
+        log_mu, outside = renormalised(expert, po_nodes, masks)
         ret = losses.reward_to_go(reward, valid)
         adv = losses.normalize(losses.advantages(ret, values, valid), valid)
         logp = losses.chosen_log_prob(logits, jnp.array([1, 0, 0]))
@@ -219,7 +228,7 @@ def test_renormalised_expert_by_gather_equals_the_slot_matching_it_replaced():
     # The PO view: the first K2 FO slots, the last few of them empty.
     po_nodes = jnp.where(jnp.arange(k2) < k2 - 3, fo_nodes[:, :k2], 0)
     po_mask = jnp.concatenate([jnp.ones((t, 1), bool), po_nodes > 0], -1)
-    new = jax.jit(losses.renormalised_expert)(node_logits, po_nodes, po_mask)
+    new = jax.jit(renormalised)(node_logits, po_nodes, po_mask)
     old = jax.jit(_old_renormalised_expert)(fo_logits, fo_nodes, fo_mask, po_nodes, po_mask)
     np.testing.assert_allclose(jnp.exp(new[0]), jnp.exp(old[0]), rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(new[1], old[1], rtol=1e-5, atol=1e-6)

@@ -610,6 +610,15 @@ def test_episode_and_batch_paths_equal_apply_and_skip_ended_chunks(shared_model)
     np.testing.assert_allclose(
         node_values[live_np], per_step_full[1][live_np], rtol=1e-4, atol=5e-5
     )
+    # MACOPO's teacher pass: those logits at the PO slots' nodes and their logsumexp,
+    # gathered inside the pass.
+    po_nodes = np.concatenate([np.zeros((*live.shape, 1), int), np.asarray(obs.customer_nodes)], -1)
+    at, log_all = jax.jit(model.logits_at_nodes)(params, states.instance, traj.state,
+                                                  jnp.asarray(po_nodes), live)  # fmt: skip
+    expected = np.take_along_axis(np.asarray(node_logits), po_nodes, axis=-1)
+    np.testing.assert_allclose(at[live_np], expected[live_np], rtol=1e-5, atol=1e-5)
+    lse = jax.nn.logsumexp(node_logits, axis=-1)
+    np.testing.assert_allclose(log_all[live_np], lse[live_np], rtol=1e-5, atol=1e-5)
 
     def loss(p):
         logits, values = pair(p)

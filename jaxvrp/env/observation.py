@@ -107,25 +107,27 @@ def _take_rows(table: jax.Array, ids: jax.Array) -> jax.Array:
     return jnp.where((ids > 0)[:, None], rows, 0.0)
 
 
-def _customer_table(state: State, pos: jax.Array) -> tuple[jax.Array, jax.Array]:
+def _customer_table(state: State, pos: jax.Array, keep=None) -> tuple[jax.Array, jax.Array]:
     """(features [N, 8] of every customer relative to `pos` and to now, squared
-    distances [N])."""
+    distances [N]); with `keep` [N] bool, zeros in the rows it does not keep (each
+    column masked before they are joined, so a reader of some columns costs only
+    those: XLA slices a concatenation into its operands)."""
     inst, t = state.instance, state.time
     rel = inst.customer_xy - pos  # [N, 2]
     sq = squared_norm(rel)
-    table = jnp.concatenate(
-        [
-            rel,
-            jnp.sqrt(sq)[:, None],
-            (inst.ready - t)[:, None],
-            (inst.due - t)[:, None],
-            inst.service[:, None],
-            inst.has_tw.astype(jnp.float32)[:, None],
-            inst.price[:, None],
-        ],
-        axis=1,
-    )
-    return table, sq
+    columns = [
+        rel[:, 0],
+        rel[:, 1],
+        jnp.sqrt(sq),
+        inst.ready - t,
+        inst.due - t,
+        inst.service,
+        inst.has_tw.astype(jnp.float32),
+        inst.price,
+    ]
+    if keep is not None:
+        columns = [jnp.where(keep, c, 0.0) for c in columns]
+    return jnp.stack(columns, axis=1), sq
 
 
 def _vehicle_table(state: State, pos: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -204,9 +206,9 @@ def node_order_observation(state: State) -> Observation:
     are) gives it the same distribution over nodes."""
     v = state.vehicle
     pos = node_position(state.instance, state.vehicle_node[v])
-    table, _ = _customer_table(state, pos)
-    n = table.shape[0]
     pending = state.status == PENDING
+    table, _ = _customer_table(state, pos, keep=pending)
+    n = table.shape[0]
     cust_ids = jnp.where(pending, jnp.arange(1, n + 1, dtype=jnp.int32), 0)
     vtable, _ = _vehicle_table(state, pos)
     m = vtable.shape[0]
@@ -216,7 +218,7 @@ def node_order_observation(state: State) -> Observation:
     return _observation(
         state,
         pos,
-        jnp.where(pending[:, None], table, 0.0),
+        table,
         cust_ids,
         jnp.where(veh_mask[:, None], vtable[others], 0.0),
         jnp.where(veh_mask, others, 0),

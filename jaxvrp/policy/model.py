@@ -134,7 +134,52 @@ class PolicyModel:
         leaves its device (a global sort would gather the whole batch onto each). The
         outputs at live decisions do not depend on S.
         """
-        b, t = valid.shape if valid is not None else _batch_and_steps(observations)
+
+        def decode(net, variables, cache, instance, views):
+            obs, critic_obs = (self._observations(instance, v) for v in views)
+            if critic_obs is None:
+                return net.apply(variables, cache, obs, method=PolicyNetwork.decode_many)
+            return net.apply(variables, cache, obs, critic_obs, method=PolicyNetwork.decode_pair)
+
+        views = (observations, critic_observations)
+        kw = {"chunk": chunk, "group": group, "remat": remat, "shards": shards}
+        return self._episodes_pass(params, instances, views, valid, decode, **kw)
+
+    def logits_at_nodes(
+        self,
+        params: Params,
+        instances: Instance,
+        states: State,
+        nodes: jax.Array,
+        valid: jax.Array | None = None,
+        chunk: int | None = None,
+        group: int = 128,
+        shards: int = 1,
+    ) -> tuple[jax.Array, jax.Array]:
+        """(logits [B, T, A] at `nodes` [B, T, A], log-normaliser [B, T]) of the policy on
+        the FO view of recorded states [B, T, ...] (`Trajectory.state`, node order): its
+        logits at the given node ids (0 the depot; e.g. each decision's PO slots), and
+        the logsumexp of all its 1+N logits, gathered and reduced inside the pass (no
+        [B, T, 1+N] array of logits is formed; MACOPO's frozen expert). The grouping and
+        chunks of `apply_batch`, forward only (no rematerialisation)."""
+
+        def decode(net, variables, cache, instance, views):
+            state, at = views
+            obs = self._observations(instance, state)
+            logits, _ = net.apply(variables, cache, obs, method=PolicyNetwork.decode_many)
+            return jnp.take_along_axis(logits, at, axis=-1), jax.nn.logsumexp(logits, axis=-1)
+
+        kw = {"chunk": chunk, "group": group, "remat": False, "shards": shards}
+        return self._episodes_pass(params, instances, (states, nodes), valid, decode, **kw)
+
+    def _episodes_pass(self, params, instances, views, valid, decode, chunk, group, remat, shards):
+        """The outputs [B, T, ...] of `decode(net, variables, cache, instance, views
+        [T', ...])` (the training network, its variables, one episode's cache, instance
+        and views) for every episode of a batch ([B] instances, `views` a pytree of
+        [B, T, ...] arrays, `valid` [B, T]), by groups of episodes sorted by length and
+        in time chunks, as `apply_batch` describes."""
+        first = next(x for x in jax.tree.leaves(views) if x is not None)
+        b, t = valid.shape if valid is not None else first.shape[:2]
         if not (isinstance(shards, int) and shards >= 1 and b % shards == 0):
             raise ValueError(f"shards must be an int >= 1 dividing the batch {b}; got {shards!r}")
         valid = jnp.ones((b, t), bool) if valid is None else valid
@@ -144,7 +189,6 @@ class PolicyModel:
         groups = part // group
         num_chunks = -(-t // chunk)
         pad = num_chunks * chunk - t
-        views = (observations, critic_observations)
         if pad:  # repeat the last step, marked invalid
             views = jax.tree.map(
                 lambda x: jnp.concatenate([x, jnp.repeat(x[:, -1:], pad, axis=1)], axis=1),
@@ -157,14 +201,8 @@ class PolicyModel:
         order = jnp.argsort(-steps, axis=1, stable=True)  # [S, part], longest first
         net = self._network(matmul=True)
         variables = {"params": params}
-
-        def decode(cache, instance, views):
-            obs, critic_obs = (self._observations(instance, v) for v in views)
-            if critic_obs is None:
-                return net.apply(variables, cache, obs, method=PolicyNetwork.decode_many)
-            return net.apply(variables, cache, obs, critic_obs, method=PolicyNetwork.decode_pair)
-
-        batched = jax.vmap(jax.vmap(decode))  # [S, G] caches and instances, [S, G, chunk] views
+        # [S, G] caches and instances, [S, G, chunk] views
+        batched = jax.vmap(jax.vmap(lambda *a: decode(net, variables, *a)))
         encode = jax.vmap(jax.vmap(lambda i: net.apply(variables, i, method=PolicyNetwork.encode)))
 
         def run_group(args):
@@ -205,15 +243,14 @@ class PolicyModel:
         inputs = (jax.tree.map(by_group, instances), jax.tree.map(by_chunk, views), longest)
         out = jax.lax.map(run_group, inputs)  # [nG, nC, S, G, chunk, ...]
 
-        def unsort(x):  # -> [B, T', ...] in the input order
+        def unsort(x):  # -> [B, T, ...] in the input order
             rest = x.shape[5:]
             x = jnp.moveaxis(x, 1, 3).reshape(groups, shards, group, num_chunks * chunk, *rest)
             x = jnp.swapaxes(x, 0, 1).reshape(shards, part, num_chunks * chunk, *rest)
             inverse = jnp.argsort(order, axis=1)
-            return jax.vmap(lambda v, o: v[o])(x, inverse).reshape(b, *x.shape[2:])
+            return jax.vmap(lambda v, o: v[o])(x, inverse).reshape(b, *x.shape[2:])[:, :t]
 
-        logits, values = jax.tree.map(unsort, out)
-        return logits[:, :t], values[:, :t]
+        return jax.tree.map(unsort, out)
 
     def _observations(self, instance: Instance, view):
         """T observations [T, ...] of a view of one episode: the view itself, or for
@@ -234,12 +271,6 @@ def auto_chunk(steps: int) -> int:
     episodes, whose chunks are many and whose last chunk wastes little, take longer
     ones."""
     return min(64, max(16, steps // 40))
-
-
-def _batch_and_steps(view) -> tuple[int, int]:
-    """(B, T) of a recorded view [B, T, ...] (an `Observation` or a `State`)."""
-    leaf = view.action_mask if isinstance(view, Observation) else view.time
-    return leaf.shape[0], leaf.shape[1]
 
 
 def make_policy(

@@ -87,28 +87,30 @@ def allowed(logits: jax.Array) -> jax.Array:
     return logits > jnp.finfo(logits.dtype).min
 
 
+def slot_node_ids(po_nodes: jax.Array, po_mask: jax.Array) -> jax.Array:
+    """[..., 1+K2] int: the node behind each PO action slot (slot 0 the depot = node 0;
+    masked slots also 0) from `customer_nodes` [..., K2] and `action_mask` [..., 1+K2]."""
+    nodes = jnp.concatenate([jnp.zeros_like(po_nodes[..., :1]), po_nodes], -1)
+    return jnp.where(po_mask, nodes, 0)
+
+
 def renormalised_expert(
-    expert_logits: jax.Array, po_nodes: jax.Array, po_mask: jax.Array
+    at_po: jax.Array, log_all: jax.Array, po_mask: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
     """(log mu~ [..., 1+K2], mass outside [...]): the expert's distribution over the PO
     action set, renormalised, and the probability mass it puts outside that set.
 
-    `expert_logits` [..., 1+N] are over nodes (slot j = node j, the depot at 0, masked
-    nodes at `finfo.min`: the FO view in node order); `po_nodes` [..., K2] is the node
-    behind each PO customer slot and `po_mask` [..., 1+K2] the PO action mask (slot 0
-    the depot). The renormalised distribution needs only the expert's logits at the PO
-    nodes, gathered (its normaliser over every node cancels); masked PO slots get
+    `at_po` [..., 1+K2] are the expert's logits (FO view, `finfo.min` where it may not
+    go) at the nodes of the PO slots (`slot_node_ids`; `PolicyModel.logits_at_nodes`
+    gathers them), `log_all` [...] the logsumexp of all its logits, `po_mask` [..., 1+K2]
+    the PO action mask (slot 0 the depot). The renormalised distribution needs only the
+    logits at the PO nodes (the normaliser over every node cancels); masked PO slots get
     `finfo.min` before the log-softmax, so their mu~ is exactly 0. Only the diagnostic
-    (the mass outside) reads every node. A stop-gradient constant (the expert is
-    frozen).
+    (the mass outside) reads `log_all`. A stop-gradient constant (the expert is frozen).
     """
-    expert_logits = jax.lax.stop_gradient(expert_logits)
-    fmin = jnp.finfo(expert_logits.dtype).min
-    nodes = jnp.concatenate([jnp.zeros_like(po_nodes[..., :1]), po_nodes], -1)  # [..., 1+K2]
-    moved = jnp.take_along_axis(expert_logits, jnp.where(po_mask, nodes, 0), axis=-1)
-    moved = jnp.where(po_mask, moved, fmin)
+    at_po, log_all = jax.lax.stop_gradient((at_po, log_all))
+    moved = jnp.where(po_mask, at_po, jnp.finfo(at_po.dtype).min)
     log_in = jax.nn.logsumexp(moved, axis=-1)
-    log_all = jax.nn.logsumexp(expert_logits, axis=-1)
     outside = jnp.clip(1.0 - jnp.exp(log_in - log_all), 0.0, 1.0)
     return jax.nn.log_softmax(moved, axis=-1), outside
 

@@ -139,12 +139,13 @@ class Stage:
         from its logits over the nodes of the FO view of the recorded states."""
         if self.expert is None:
             raise ValueError("stage 'macopo' needs the expert's model (Stage.create(..., expert))")
-        expert_logits, _ = self.expert.apply_batch(
-            expert_params, instances, traj.state, traj.valid, remat=False,
+        obs = traj.observation
+        nodes = losses.slot_node_ids(obs.customer_nodes, obs.action_mask)  # [B, T, 1+K2]
+        at_po, log_all = self.expert.logits_at_nodes(
+            expert_params, instances, traj.state, nodes, traj.valid,
             shards=self.config.num_devices,
         )  # fmt: skip
-        obs = traj.observation  # the expert's logits are over nodes: [B, T, 1+N]
-        return losses.renormalised_expert(expert_logits, obs.customer_nodes, obs.action_mask)
+        return losses.renormalised_expert(at_po, log_all, obs.action_mask)
 
     def loss(self, params, instances, traj, log_mu, beta1):
         """The stage's loss of one batch (beta1 a constant; `log_mu` None without an
