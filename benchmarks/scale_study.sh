@@ -11,8 +11,8 @@
 #   bash benchmarks/scale_study.sh pairs [m5|n100]  # MACOPO / MAPG at k2 = 20, three seeds, two settings
 #   bash benchmarks/scale_study.sh ablation     # MACOPO with beta1 held against the cross-entropy
 #   bash benchmarks/scale_study.sh evaluate     # the study's sweeps (benchmarks/RESULTS.md); or
-#     evaluate-main (experts and mixed runs), evaluate-pairs [m5|n100], evaluate-ablation,
-#     evaluate-transformer alone
+#     evaluate-main (experts and mixed runs), evaluate-mixed1k, evaluate-pairs [m5|n100],
+#     evaluate-ablation, evaluate-transformer alone
 #   bash benchmarks/scale_study.sh all          # every part, in this order
 #
 # RUNS (default runs/scale) holds the run directories. On a 2-core CPU every run uses the
@@ -162,6 +162,21 @@ evaluate_main() {  # needs the experts and the mixed runs
     --out "$OUT/scale-up-fo"
 }
 
+evaluate_mixed1k() {  # needs the mixed1k runs; the shipped policies play with the guard on
+  # Every shipped policy and the two mixed1k runs at N = 50, M = 10 (1,000 instances):
+  # the check that the depot guard and the fine-tuning cost nothing at the training size.
+  local shipped=(cpu-expert cpu-macopo-k1 cpu-macopo-k2 cpu-macopo-k20 cpu-mapg-k1 cpu-mapg-k2
+    cpu-expert-m5 cpu-expert-n100 cpu-mixed-expert cpu-mixed-macopo-k2)
+  jaxvrp evaluate "${shipped[@]}" "$RUNS/expert-mixed1k" "$RUNS/macopo-mixed1k-k2" \
+    --label "${shipped[@]}" fo-mixed1k macopo-mixed1k --expert cpu-mixed-expert \
+    --sizes 50 --vehicles 10 --views 9:20 9:50 --instances 1000 --workers 2 \
+    --out "$OUT/mixed1k-n50"
+  # The retirement table and the scale-up against the rule, guard off and on.
+  python benchmarks/scale_retirement.py "$RUNS/macopo-mixed1k-k2" "$RUNS/expert-mixed1k" \
+    --sizes 50:10 100:20 200:40 500:100 1000:200 --instances 100 --guard both \
+    --out "$OUT/retirement-mixed1k"
+}
+
 evaluate_pairs() {  # needs the pairs; evaluate-pairs [m5|n100]
   local settings=("$@")
   [ ${#settings[@]} -eq 0 ] && settings=(m5 n100)
@@ -212,17 +227,18 @@ case "${1:-}" in
   transformer) transformer ;;
   pairs) shift; pairs "$@" ;;
   ablation) ablation ;;
-  evaluate) evaluate_main; evaluate_pairs; evaluate_ablation; evaluate_transformer ;;
+  evaluate) evaluate_main; evaluate_mixed1k; evaluate_pairs; evaluate_ablation; evaluate_transformer ;;
   evaluate-main) evaluate_main ;;
+  evaluate-mixed1k) evaluate_mixed1k ;;
   evaluate-pairs) shift; evaluate_pairs "$@" ;;
   evaluate-ablation) evaluate_ablation ;;
   evaluate-transformer) evaluate_transformer ;;
   all)
     widths; experts; mixed; mixed1k; transformer; pairs; ablation
-    evaluate_main; evaluate_pairs; evaluate_ablation; evaluate_transformer
+    evaluate_main; evaluate_mixed1k; evaluate_pairs; evaluate_ablation; evaluate_transformer
     ;;
   *)
-    echo "usage: $0 widths|experts|mixed|mixed1k|transformer|pairs|ablation|evaluate[-main|-pairs|-ablation|-transformer]|all" >&2
+    echo "usage: $0 widths|experts|mixed|mixed1k|transformer|pairs|ablation|evaluate[-main|-mixed1k|-pairs|-ablation|-transformer]|all" >&2
     exit 2
     ;;
 esac

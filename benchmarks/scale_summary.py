@@ -9,6 +9,10 @@ output folders (sweep.json and rewards.npz):
         # and all seeds pooled (the mean over seeds of each instance's difference)
     python benchmarks/scale_summary.py speed DIR [DIR ...]
         # per set and method: compile time, run time, decisions per second of the sweep
+    python benchmarks/scale_summary.py shipped DIR
+        # each method labelled with a shipped policy's name against the figures recorded
+        # beside it (figures.json), the same set and view: then, now, the difference and
+        # whether now is no worse than then by more than the recorded 95% CI
     python benchmarks/scale_summary.py curves RUN [RUN ...] [--windows 10]
         # training runs (their metrics.jsonl): mean training reward in equal windows of
         # instances seen, and the wall time of the training chunks
@@ -135,6 +139,34 @@ def speed(folders: list[Path]) -> str:
     return "\n".join(lines)
 
 
+def shipped(folder: Path) -> str:
+    from jaxvrp.train.checkpoint import SHIPPED, shipped_policies
+
+    rows, _ = load(folder)
+    names = set(shipped_policies())
+    lines = [
+        "| policy | set | view | recorded | 95% CI | now | 95% CI | now - recorded "
+        "| not worse beyond CI |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        path = SHIPPED / r["method"] / "figures.json"
+        if r["method"] not in names or not path.is_file():
+            continue
+        evaluation = json.loads(path.read_text()).get("evaluation", {})
+        recorded = evaluation.get("mean_reward_and_ci95", {})
+        view = f"k1={r['k1']}, k2={r['k2']}"
+        if view not in recorded.get(r["set"], {}):
+            continue
+        mean, ci = recorded[r["set"]][view]
+        d = r["mean"] - mean
+        lines.append(
+            f"| {r['method']} | {r['set']} | ({r['k1']}, {r['k2']}) | {mean:.2f} | +-{ci:.2f} | "
+            f"{r['mean']:.2f} | +-{r['ci95']:.2f} | {d:+.2f} | {'yes' if d >= -ci else 'no'} |"
+        )
+    return "\n".join(lines)
+
+
 def curves(runs: list[Path], windows: int) -> str:
     """Each run's mean training reward (the sampled episodes of its batches) in equal
     windows of instances seen (the longest run's count split in `windows`), so runs
@@ -187,12 +219,16 @@ def main() -> None:
     s.add_argument("--view")
     v = sub.add_parser("speed")
     v.add_argument("folders", nargs="+", type=Path)
+    h = sub.add_parser("shipped")
+    h.add_argument("folder", type=Path)
     c = sub.add_parser("curves")
     c.add_argument("runs", nargs="+", type=Path)
     c.add_argument("--windows", type=int, default=10)
     args = parser.parse_args()
     if args.command == "curves":
         print(curves(args.runs, args.windows))
+    elif args.command == "shipped":
+        print(shipped(args.folder))
     elif args.command == "speed":
         print(speed(args.folders))
     elif args.command == "table":

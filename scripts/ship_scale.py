@@ -3,7 +3,7 @@ is"): each run's config, run.json and final checkpoint under jaxvrp/policies/NAM
 figures.json holding the short greedy check a test reproduces and the figures the policy
 reached in the study's sweeps (mean reward and 95% CI per set and view).
 
-    python scripts/ship_scale.py RUNS_DIR SWEEP_JSON [SWEEP_JSON ...]
+    python scripts/ship_scale.py RUNS_DIR SWEEP_JSON [SWEEP_JSON ...] [--only NAME ...]
 
 RUNS_DIR holds the runs of benchmarks/scale_study.sh; in the sweeps they are labelled as
 that script's `evaluate` part labels them.
@@ -24,6 +24,9 @@ POLICIES = {
     "cpu-expert-n100": ("expert-n100", "fo-n100-m10", None),
     "cpu-mixed-expert": ("expert-mixed", "fo-mixed", None),
     "cpu-mixed-macopo-k2": ("macopo-mixed-k2", "macopo-mixed", "cpu-mixed-expert"),
+    # fine-tuned from the two above on n ~ U(20, 1000) (scale_study.sh mixed1k)
+    "cpu-mixed1k-expert": ("expert-mixed1k", "fo-mixed1k", None),
+    "cpu-mixed1k-macopo-k2": ("macopo-mixed1k-k2", "macopo-mixed1k", "cpu-mixed1k-expert"),
 }
 
 
@@ -40,10 +43,12 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("runs", type=Path)
     p.add_argument("sweeps", type=Path, nargs="+")
+    p.add_argument("--only", nargs="+", choices=sorted(POLICIES), help="ship these alone")
     args = p.parse_args()
     sweeps = [json.loads(path.read_text()) for path in args.sweeps]
     sources = [str(path) for path in args.sweeps]
-    for name, (run, label, expert) in POLICIES.items():
+    for name in args.only or POLICIES:
+        run, label, expert = POLICIES[name]
         figures = merged_figures(sweeps, label, sources)
         print(f"shipped {ship(args.runs / run, name, expert, figures)}")
 

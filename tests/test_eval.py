@@ -250,10 +250,12 @@ def test_shipped_policies_reproduce_the_figures_recorded_beside_them():
     recorded = recorded_checks()
     reproduction = {"cpu-expert", "cpu-macopo-k1", "cpu-macopo-k2", "cpu-mapg-k1", "cpu-mapg-k2"}
     study = {"cpu-expert-m5", "cpu-expert-n100", "cpu-mixed-expert", "cpu-mixed-macopo-k2"}
+    study |= {"cpu-mixed1k-expert", "cpu-mixed1k-macopo-k2"}
     assert reproduction | study | {"cpu-macopo-k20"} <= set(recorded)
     for name in reproduction | study:  # the sweep figures each reached, beside it
         figures = json.loads((SHIPPED / name / "figures.json").read_text())["evaluation"]
-        assert figures["instances"] == 1000 and len(figures["mean_reward_and_ci95"]) >= 2
+        assert figures["instances"] == 1000 and len(figures["mean_reward_and_ci95"]) >= 1
+        assert read_config(run_path(name)).model.depot_guard  # every shipped policy: guard on
     # The other study policies load by name with their trained config; their check is not
     # replayed here (one compile each, beyond the suite's budget): check_rewards([name]).
     for name in study - {"cpu-mixed-macopo-k2"}:
