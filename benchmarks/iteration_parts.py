@@ -1,6 +1,7 @@
 """Where a stage-2 training iteration's time goes as N grows: MACOPO with the `cpu`
 preset's model at N customers and M = N/5 vehicles, k = (9, 20) (k1 clipped to M-1),
-batch `--batch`, fresh parameters (the expert's too), one device on both threads.
+batch `--batch`, fresh parameters (the expert's too), one device on both threads: the
+setup of benchmarks/size_costs.py's training rows (`fresh_stage`).
 
 Each part is its own jitted program, timed on the same batch of episodes (best of
 `--repeats` after a warm-up; compile time apart), per live decision played:
@@ -20,7 +21,6 @@ Writes iteration_parts.{json,md} (results/ by default) and prints the table.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -30,9 +30,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_info, markdown_table, write_results
-
-from jaxvrp import EnvConfig, PolicyModel, TrainConfig
-from jaxvrp.train.stages import Stage
+from size_costs import fleet, fresh_stage  # the same stage setup as its training rows
 
 PARTS = ("rollout", "expert", "loss", "actor")
 
@@ -52,19 +50,9 @@ def timed(fn, args, repeats: int):
 
 
 def measure(n: int, batch: int, repeats: int) -> dict:
-    m = max(2, n // 5)
-    config = TrainConfig.preset(
-        "cpu", "macopo", env=EnvConfig(num_customers=n, num_vehicles=m), batch_size=batch,
-        k1_range=(min(9, m - 1),) * 2, k2_range=(20, 20),
-    )  # fmt: skip
-    config = dataclasses.replace(config, model=config.model.resolved())
-    expert_cfg = dataclasses.replace(config, stage="expert", k1_range=None, k2_range=None)
-    expert = PolicyModel.create(expert_cfg.model, expert_cfg.stage_env)
-    stage = Stage.create(config, expert)
-    params = stage.init(jax.random.key(0)).params
-    expert_params = expert.init(jax.random.key(5))
-
-    row = {"N": n, "M": m}
+    stage, state, expert_params = fresh_stage("macopo", n, batch)
+    params = state.params
+    row = {"N": n, "M": fleet(n)}
     c, s, (states, _, traj) = timed(stage.collect, (params, jax.random.key(1)), repeats)
     row["rollout"] = (c, s)
     decisions = float(traj.valid.sum())

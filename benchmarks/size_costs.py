@@ -136,11 +136,12 @@ def measure_decisions(codes: dict, sizes: list[int], batch: int, rounds: int) ->
 # ---------------------------------------------------------------- training
 
 
-def train_worker(stage: str, n: int, batch: int, repeats: int) -> dict:
-    """One (stage, size) of the code on the path: compile and time `Stage.update`."""
+def fresh_stage(stage: str, n: int, batch: int):
+    """(Stage, its initial TrainState, the expert's parameters or None) of `stage` with
+    the `cpu` preset at N = n, M = N/5, k = (9, 20) (k1 clipped), fresh parameters (a
+    fresh expert for MACOPO)."""
     import jax
 
-    import jaxvrp
     from jaxvrp import EnvConfig, PolicyModel, TrainConfig
     from jaxvrp.train.stages import Stage
 
@@ -155,8 +156,17 @@ def train_worker(stage: str, n: int, batch: int, repeats: int) -> dict:
         expert_cfg = dataclasses.replace(config, stage="expert", k1_range=None, k2_range=None)
         expert = PolicyModel.create(expert_cfg.model, expert_cfg.stage_env)
     st = Stage.create(config, expert)
-    state = st.init(jax.random.key(0))
     expert_params = expert.init(jax.random.key(5)) if expert is not None else None
+    return st, st.init(jax.random.key(0)), expert_params
+
+
+def train_worker(stage: str, n: int, batch: int, repeats: int) -> dict:
+    """One (stage, size) of the code on the path: compile and time `Stage.update`."""
+    import jax
+
+    import jaxvrp
+
+    st, state, expert_params = fresh_stage(stage, n, batch)
     update = jax.jit(st.update)
     t0 = time.perf_counter()
     compiled = update.lower(state, expert_params).compile()
