@@ -46,7 +46,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_info, markdown_table, matmul_peak, timed, write_results
 
 N, M, PO_K2 = 50, 10, 20
-GROUP, CHUNK = 128, 16  # apply_batch's defaults: episodes per group, steps per chunk
+# Episodes per group (fixed here: `apply_batch`'s default for `fast` sizes its groups to
+# a CPU core's cache; 128 is its `transformer` one), steps per chunk (its default).
+GROUP, CHUNK = 128, 16
 MODELS = ("small", "cpu", "default")
 # (FP32 FLOP/s without tensor cores, memory bytes/s) from NVIDIA's data sheets.
 DEVICES = {"H100 SXM": (67e12, 3.35e12), "H200": (67e12, 4.8e12)}
@@ -80,16 +82,20 @@ def stage_of(name: str, stage: str, batch: int):
     return Stage.create(cfg, PolicyModel.create(expert_cfg.model, expert_cfg.stage_env))
 
 
-def _one_chunk_stage(stage, steps: int):
-    """`stage` with models whose `apply_batch` runs `steps` steps as one chunk."""
+def _stage_with(stage, **fixed):
+    """`stage` with models whose `apply_batch` and `logits_at_nodes` take `fixed` (e.g.
+    `chunk=steps`: the steps as one chunk)."""
     import dataclasses
 
-    class OneChunk(type(stage.model)):
+    class Fixed(type(stage.model)):
         def apply_batch(self, *args, **kw):
-            return super().apply_batch(*args, **{**kw, "chunk": steps})
+            return super().apply_batch(*args, **{**kw, **fixed})
+
+        def logits_at_nodes(self, *args, **kw):
+            return super().logits_at_nodes(*args, **{**kw, **fixed})
 
     def swap(model):
-        return None if model is None else OneChunk(model.model_config, model.env_config)
+        return None if model is None else Fixed(model.model_config, model.env_config)
 
     return dataclasses.replace(stage, model=swap(stage.model), expert=swap(stage.expert))
 
@@ -101,7 +107,7 @@ def programs(name: str, stage_name: str, batch: int):
 
     from jaxvrp import make_earliest_due_feasible, make_sampling_policy
 
-    stage = stage_of(name, stage_name, batch)
+    stage = _stage_with(stage_of(name, stage_name, batch), group=GROUP)
     env, model = stage.env, stage.model
     params = model.init(jax.random.key(1))
     state = stage.init(jax.random.key(0), params)
@@ -119,7 +125,7 @@ def programs(name: str, stage_name: str, batch: int):
     # The same stage whose loss pass runs the group's steps as one chunk: its loops at
     # trip count 1, so XLA's count covers every step (the real pass, timed, runs the
     # same decisions in 16-step chunks; it skips chunks past the group's longest episode).
-    one_chunk = _one_chunk_stage(stage, chunks * CHUNK)
+    one_chunk = _stage_with(stage, chunk=chunks * CHUNK, group=GROUP)
 
     log_mu = None
     if stage.expert is not None:

@@ -17,14 +17,14 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from jaxvrp.policy.config import ModelConfig
-from jaxvrp.policy.features import NUM_DEPOT, NUM_DYNAMIC, NUM_VEHICLE
+from jaxvrp.policy.features import NUM_DEPOT, NUM_DYNAMIC, NUM_VEHICLE, NodeDynamic
 from jaxvrp.policy.layers import Dense, FeedForward, compute_dtype, einsum, masked_fill, matmul
 
 
@@ -186,8 +186,10 @@ class FastTrunk(nn.Module):
         cfg = self.config
         d, h = cfg.embed_dim, cfg.num_heads
         dh = d // h
-        dyn = jnp.where(cust_mask[:, None, :], dyn_in, 0.0)  # [T, 7, C]; empty slots zeroed
-        other = other_inputs(depot_in, veh_in, veh_mask)  # [T, 10, 1+K1]
+        dyn = dyn_in  # [T, 7, C], or its linear parts over the candidates in node order
+        if not isinstance(dyn, NodeDynamic):  # empty slots zeroed
+            dyn = jnp.where(cust_mask[:, None, :], dyn, 0.0)
+        other = other_inputs(depot_in, veh_in, veh_mask)  # tokens [depot, K1 vehicles]
         depot_mask = jnp.ones((veh_mask.shape[0], 1), bool)  # not veh_mask[:, :1]: K1 may be 0
         other_mask = jnp.concatenate([depot_mask, veh_mask], axis=1)
         scale = 1 / math.sqrt(dh)
@@ -205,11 +207,15 @@ class FastTrunk(nn.Module):
             cust = scores(table[2 * i], q.reshape(-1, h, dh))
             cust = cust + dyn_kv.scores(dyn, q)  # [T, H, C]
             rest = other_kv.scores(other, q)  # [T, H, 1+K1]
-            w_cust, w_rest = two_part_softmax(
+            # The read-outs are linear in the weights: they take the softmax's numerators
+            # and the sum is divided by its denominator after ([T, H, dh], not [T, H, C]:
+            # the backward pass then has no reduction over the candidates).
+            e_cust, e_rest, total = two_part_exp(
                 cust * scale, cust_mask[:, None], rest * scale, other_mask[:, None]
             )
-            out = read(w_cust, table[2 * i + 1]).reshape(-1, d)
-            out = out + dyn_kv.read(dyn, w_cust) + other_kv.read(other, w_rest)
+            out = read(e_cust, table[2 * i + 1]).reshape(-1, d)
+            out = out + dyn_kv.read(dyn, e_cust) + other_kv.read(other, e_rest)
+            out = (out.reshape(-1, h, dh) / total).reshape(-1, d)
             ctx = ctx + self.attn_out[i](out)
         ctx = ctx + self.ff(self.ff_norm(ctx))
         ctx = self.out_norm(ctx)
@@ -223,39 +229,59 @@ class FastTrunk(nn.Module):
             ptr_keys = ptr_keys.reshape(1, d, -1)
         cust = scores(ptr_keys, q[:, None])[:, 0]
         cust = cust + self.pointer_dynamic.scores(dyn, q)[:, 0]  # [T, C]
-        depot = self.pointer_other.scores(other[..., :1], q)[:, 0, 0]  # [T]
+        depot_only = other._replace(vehicles=other.vehicles[..., :0])
+        depot = self.pointer_other.scores(depot_only, q)[:, 0, 0]  # [T]
         return cust / math.sqrt(d), depot / math.sqrt(d), ctx
 
 
 NUM_OTHER = NUM_DEPOT + NUM_VEHICLE + 2  # + an indicator of each type: its keys' bias
 
 
-def other_inputs(depot_in: jax.Array, veh_in: jax.Array, veh_mask: jax.Array) -> jax.Array:
-    """[T, 10, 1+K1] raw features of the tokens [depot, K1 vehicles]: the depot's 3
-    features, a vehicle's 5, then an indicator of the depot and one of a vehicle (the
-    bias of their keys and values). Each token fills its own rows and zeros the rest;
-    empty vehicle slots are zeroed (their garbage never enters a product)."""
-    t, k1 = veh_in.shape[:2]
-    veh = jnp.where(veh_mask[:, None, :], jnp.swapaxes(veh_in, 1, 2), 0.0)  # [T, 5, K1]
-    zeros, ones = jnp.zeros((t, 1, 1 + k1)), jnp.ones((t, 1, 1))
-    depot = jnp.concatenate(
-        [depot_in[:, :, None], jnp.zeros((t, NUM_VEHICLE, 1)), ones, zeros[..., :1]], 1
-    )
-    vehicles = jnp.concatenate(
-        [jnp.zeros((t, NUM_DEPOT, k1)), veh, zeros[..., 1:], ones.repeat(k1, 2)], 1
-    )
-    return jnp.concatenate([depot, vehicles], axis=2)
+class OtherTokens(NamedTuple):
+    """The tokens [depot, K1 vehicles] of T decisions, feature-major, as their nonzero
+    features only: 10 raw features per token (the depot's 3, a vehicle's 5, then an
+    indicator of the depot and one of a vehicle: the bias of their keys and values), of
+    which a depot fills rows `DEPOT_ROWS` and a vehicle `VEHICLE_ROWS` (`LinearTokens`
+    reads them so, never forming the [T, 10, 1+K1] array of mostly zeros)."""
+
+    depot: jax.Array  # [T, 4]: the depot's 3 features and its indicator (1)
+    vehicles: jax.Array  # [T, 6, K1]: each vehicle's 5 features and 1 (0 in empty slots)
 
 
-def two_part_softmax(a, a_mask, b, b_mask):
-    """softmax over the concatenation of a [..., n] and b [..., m], masked with
-    `finfo.min` where their masks are False, as its two parts (the concatenation is
-    never formed)."""
+DEPOT_ROWS = (0, 1, 2, 8)
+VEHICLE_ROWS = (3, 4, 5, 6, 7, 9)
+
+
+def other_inputs(depot_in: jax.Array, veh_in: jax.Array, veh_mask: jax.Array) -> OtherTokens:
+    """The tokens [depot, K1 vehicles] from the depot's features [T, 3] and the observed
+    vehicles' [T, K1, 5] with their mask [T, K1]; empty vehicle slots are zeroed (their
+    garbage never enters a product)."""
+    t = veh_in.shape[0]
+    veh = jnp.swapaxes(veh_in, 1, 2)  # [T, 5, K1]
+    veh = jnp.concatenate([veh, jnp.ones_like(veh[:, :1])], axis=1)
+    depot = jnp.concatenate([depot_in, jnp.ones((t, 1), depot_in.dtype)], axis=1)
+    return OtherTokens(depot, jnp.where(veh_mask[:, None, :], veh, 0.0))
+
+
+def _rows(x: jax.Array, rows: tuple[int, ...]) -> jax.Array:
+    """x[..., rows] for sorted static rows, as slices of its runs (no gather)."""
+    runs, start = [], 0
+    for i in range(1, len(rows) + 1):
+        if i == len(rows) or rows[i] != rows[i - 1] + 1:
+            runs.append(x[..., rows[start] : rows[i - 1] + 1])
+            start = i
+    return jnp.concatenate(runs, axis=-1)
+
+
+def two_part_exp(a, a_mask, b, b_mask):
+    """(e_a, e_b, total): the softmax over the concatenation of a [..., n] and b [..., m]
+    (masked with `finfo.min` where their masks are False) as its numerators in two parts
+    and their sum [..., 1], softmax = (e_a, e_b) / total (the concatenation is never
+    formed)."""
     a, b = masked_fill(a, a_mask), masked_fill(b, b_mask)
     top = jax.lax.stop_gradient(jnp.maximum(jnp.max(a, -1), jnp.max(b, -1)))[..., None]
     ea, eb = jnp.exp(a - top), jnp.exp(b - top)
-    total = jnp.sum(ea, -1, keepdims=True) + jnp.sum(eb, -1, keepdims=True)
-    return ea / total, eb / total
+    return ea, eb, jnp.sum(ea, -1, keepdims=True) + jnp.sum(eb, -1, keepdims=True)
 
 
 def block_diagonal(w: jax.Array, heads: int) -> jax.Array:
@@ -292,19 +318,65 @@ class LinearTokens(nn.Module):
         if self.value:
             self.w_value = self.param("value_kernel", init, (self.features, self.dim))
 
-    def scores(self, x: jax.Array, q: jax.Array) -> jax.Array:
-        """[T, H, n]: per-head q_h . k_i,h for tokens x [T, F, n] and queries q [T, D]."""
+    def scores(self, x, q: jax.Array) -> jax.Array:
+        """[T, H, n]: per-head q_h . k_i,h for tokens x [T, F, n] (or their linear parts,
+        `NodeDynamic`) and queries q [T, D]."""
         u = matmul(q, block_diagonal(self.w_key, self.heads), self.dtype)
-        u = u.reshape(-1, self.heads, self.features)
+        u = u.reshape(-1, self.heads, self.features)  # [T, H, F]
+        if isinstance(x, NodeDynamic):
+            return self._scores_of_parts(x, u)
+        if isinstance(x, OtherTokens):
+            depot = jnp.sum(_rows(u, DEPOT_ROWS) * x.depot[:, None, :], -1, keepdims=True)
+            return jnp.concatenate([depot, self._contract(_rows(u, VEHICLE_ROWS), x.vehicles)], -1)
+        return self._contract(u, x)
+
+    def read(self, x, w: jax.Array) -> jax.Array:
+        """[T, D]: every head's sum_i w[t, h, i] v_i,h for tokens x [T, F, n] (or their
+        linear parts, `NodeDynamic`) and weights w [T, H, n], heads side by side."""
+        if isinstance(x, NodeDynamic):
+            z = self._read_of_parts(x, w)
+        elif isinstance(x, OtherTokens):  # rows 0-2, 3-7, 8, 9 (`DEPOT_ROWS`, `VEHICLE_ROWS`)
+            z_d = w[..., :1] * x.depot[:, None, :]  # [T, H, 4]
+            z_v = einsum("thk,tfk->thf", w[..., 1:], x.vehicles, self.dtype)  # [T, H, 6]
+            z = jnp.concatenate([z_d[..., :3], z_v[..., :5], z_d[..., 3:], z_v[..., 5:]], -1)
+        else:
+            z = einsum("thn,tfn->thf", w, x, self.dtype)  # [T, H, F]
+        z = z.reshape(w.shape[0], -1)  # [T, H*F]
+        return matmul(z, block_diagonal(self.w_value, self.heads).T, self.dtype)
+
+    def _contract(self, u: jax.Array, x: jax.Array) -> jax.Array:
+        """[T, H, n]: sum_f u[t, h, f] x[t, f, n]."""
         if self.matmul:
             return einsum("thf,tfn->thn", u, x, self.dtype)
         out = u[:, :, 0, None] * x[:, None, 0]  # F fused multiply-adds
-        for f in range(1, self.features):
+        for f in range(1, x.shape[1]):
             out = out + u[:, :, f, None] * x[:, None, f]
         return out
 
-    def read(self, x: jax.Array, w: jax.Array) -> jax.Array:
-        """[T, D]: every head's sum_i w[t, h, i] v_i,h for tokens x [T, F, n] and weights
-        w [T, H, n], heads side by side."""
-        z = einsum("thn,tfn->thf", w, x, self.dtype).reshape(w.shape[0], -1)  # [T, H*F]
-        return matmul(z, block_diagonal(self.w_value, self.heads).T, self.dtype)
+    def _scores_of_parts(self, x: NodeDynamic, u: jax.Array) -> jax.Array:
+        """u . (P_f fixed + P_e ego + P_v varying) (`NodeDynamic`). The episode's part and
+        the decision's constant (on `fixed`'s row of ones) are one matrix product
+        [T H, 5] x [5, n] shared by the decisions (its gradient one more: no reduction
+        over the candidates), the varying part a contraction over its 2 features."""
+        p_f, p_e, p_v = x.maps
+        u_f, u_e, u_v = (jnp.einsum("thf,fp->thp", u, p) for p in (p_f, p_e, p_v))
+        const = jnp.einsum("the,te->th", u_e, x.ego)[..., None]  # [T, H, 1]
+        u_f = jnp.concatenate([u_f, const], axis=-1)  # [T, H, 5]
+        if self.matmul:
+            out = einsum("thp,pn->thn", u_f, x.fixed, self.dtype)
+        else:
+            out = self._contract(u_f, x.fixed[None])
+        return out + self._contract(u_v, x.varying)
+
+    def _read_of_parts(self, x: NodeDynamic, w: jax.Array) -> jax.Array:
+        """[T, H, F]: sum_n w[t, h, n] x[t, :, n] from the parts (`_scores_of_parts`);
+        the weights' sum (times the decision's part) from `fixed`'s row of ones."""
+        p_f, p_e, p_v = x.maps
+        if self.matmul:
+            s_f = einsum("thn,pn->thp", w, x.fixed, self.dtype)  # [T, H, 5]
+        else:
+            s_f = einsum("thn,tpn->thp", w, x.fixed[None], self.dtype)
+        s_v = einsum("thn,tvn->thv", w, x.varying, self.dtype)
+        ego = s_f[..., 4:] * x.ego[:, None, :]  # [T, H, 3]
+        parts = ((s_f[..., :4], p_f), (ego, p_e), (s_v, p_v))
+        return sum(jnp.einsum("thp,fp->thf", a, p) for a, p in parts)

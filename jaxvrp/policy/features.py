@@ -116,14 +116,58 @@ def static_from_instance(instance: Instance, s: Scales) -> jax.Array:
     return _static(instance.service, has_tw, instance.price, rel[:, 0], rel[:, 1], s)
 
 
-def dynamic_in_node_order(
-    customer_xy: jax.Array, ready: jax.Array, due: jax.Array, obs: Observation, s: Scales
+class NodeDynamic(NamedTuple):
+    """The dynamic features [T, 7, N] of every customer in node order for T decisions of
+    one episode, held as their linear parts: x = P_f @ fixed + (P_e @ ego)[:, :, None]
+    + P_v @ varying, with (P_f, P_e, P_v) = `maps`.
+
+    Five of the seven features are a per-customer number of the episode minus one of the
+    decision (dx = x_c - x_v, ready - t, ...), so a layer linear in them
+    (`jaxvrp.policy.fast.LinearTokens`) reads the episode's `fixed` [5, N] with one
+    matrix product shared by the T decisions, and only the distance and the wait vary
+    per decision and customer: 2 numbers per customer instead of 7.
+    """
+
+    # [5, N]: x / L, y / L, ready / T, due / T, 1 (a row of ones; 0 for padding customers)
+    fixed: jax.Array
+    ego: jax.Array  # [T, 3]: the acting vehicle's x / L, y / L, t / T
+    varying: jax.Array  # [T, 2, N]: dist / L, wait / T
+    maps: tuple[jax.Array, jax.Array, jax.Array]  # [7, 4], [7, 3], [7, 2] constants
+
+
+def dynamic_maps(s: Scales) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(P_f [7, 4], P_e [7, 3], P_v [7, 2]): the `_dynamic` features (dx, dy, dist,
+    ready - t, due - t, slack, wait) as linear maps of `NodeDynamic`'s parts (P_f of the
+    first four rows of `fixed`); slack / T = due / T - t / T - (dist / L) L / (V T)."""
+    kappa = s.length / (s.speed * s.time)
+    fixed = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1],
+             [0, 0, 0, 1], [0, 0, 0, 0]]  # fmt: skip
+    ego = [[-1, 0, 0], [0, -1, 0], [0, 0, 0], [0, 0, -1], [0, 0, -1], [0, 0, -1], [0, 0, 0]]
+    varying = [[0, 0], [0, 0], [1, 0], [0, 0], [0, 0], [-kappa, 0], [0, 1]]
+    return tuple(jnp.asarray(m, jnp.float32) for m in (fixed, ego, varying))
+
+
+def node_fixed(
+    customer_xy: jax.Array, ready: jax.Array, due: jax.Array, present: jax.Array, s: Scales
 ) -> jax.Array:
-    """[7, N] (feature-major): the dynamic part of every customer in node order (from the instance's
-    `customer_xy [N, 2]`, `ready [N]`, `due [N]`), relative to the acting vehicle's
-    position and time in `obs.self_features`. Rows of customers the observation does not
-    hold must be masked by the caller."""
+    """[5, N]: `NodeDynamic.fixed` from the instance's `customer_xy` [N, 2], `ready`,
+    `due` [N], zeros where `present` [N] is False (what padding rows hold is never
+    read)."""
+    cols = [customer_xy[:, 0] / s.length, customer_xy[:, 1] / s.length]
+    cols += [ready / s.time, due / s.time, jnp.ones_like(ready)]
+    return jnp.where(present, jnp.stack(cols), 0.0)
+
+
+def node_ego(obs: Observation, s: Scales) -> jax.Array:
+    """[3]: `NodeDynamic.ego` of one observation (the acting vehicle's x, y, t)."""
+    f = obs.self_features
+    return jnp.stack([f[0] / s.length, f[1] / s.length, f[2] / s.time])
+
+
+def node_varying(customer_xy: jax.Array, ready: jax.Array, obs: Observation, s: Scales):
+    """[2, N]: `NodeDynamic.varying` of one observation: each customer's distance from
+    the acting vehicle and its wait max(ready - t - dist / V, 0), scaled."""
     t = obs.self_features[2]
-    rel = customer_xy - obs.self_features[:2]
-    dist = jnp.sqrt(squared_norm(rel))
-    return _dynamic(rel[:, 0], rel[:, 1], dist, ready - t, due - t, s)
+    dist = jnp.sqrt(squared_norm(customer_xy - obs.self_features[:2]))
+    wait = jnp.maximum(ready - t - dist / s.speed, 0.0)
+    return jnp.stack([dist / s.length, wait / s.time])

@@ -101,7 +101,7 @@ class PolicyModel:
         valid: jax.Array | None = None,
         critic_observations: Observation | None = None,
         chunk: int | None = None,
-        group: int = 128,
+        group: int | None = None,
         remat: bool = True,
         shards: int = 1,
     ) -> tuple[jax.Array, jax.Array]:
@@ -120,8 +120,10 @@ class PolicyModel:
         A = 1+N, slot j = node j (the depot at 0).
 
         Only live decisions cost: the episodes are sorted by their number of live
-        decisions and split into groups of `group` (a divisor of B; else one group);
-        each group builds its per-episode caches, then runs its decisions in time
+        decisions and split into groups of `group` (a divisor of B; else one group;
+        default `auto_group`: for `fast`, as many episodes as keep a chunk's attention
+        weights within a core's cache); each group builds its per-episode caches, then
+        runs its decisions in time
         chunks of `chunk` steps (default `auto_chunk(T)`: 16 for short episodes, up to
         64 for long ones), stopping after the chunk holding its longest episode's
         last live decision. Outputs at steps that no chunk ran are 0; every live
@@ -153,7 +155,7 @@ class PolicyModel:
         nodes: jax.Array,
         valid: jax.Array | None = None,
         chunk: int | None = None,
-        group: int = 128,
+        group: int | None = None,
         shards: int = 1,
     ) -> tuple[jax.Array, jax.Array]:
         """(logits [B, T, A] at `nodes` [B, T, A], log-normaliser [B, T]) of the policy on
@@ -180,11 +182,20 @@ class PolicyModel:
         in time chunks, as `apply_batch` describes."""
         first = next(x for x in jax.tree.leaves(views) if x is not None)
         b, t = valid.shape if valid is not None else first.shape[:2]
+        # Recorded states' statuses as int8 ([B, T, N] codes 0..5: a quarter of the bytes
+        # that the sorting and chunking copy); `_observations` widens them back.
+        views = jax.tree.map(
+            lambda v: v.replace(status=v.status.astype(jnp.int8)) if isinstance(v, State) else v,
+            views,
+            is_leaf=lambda v: isinstance(v, State),
+        )
         if not (isinstance(shards, int) and shards >= 1 and b % shards == 0):
             raise ValueError(f"shards must be an int >= 1 dividing the batch {b}; got {shards!r}")
         valid = jnp.ones((b, t), bool) if valid is None else valid
         chunk = max(1, min(auto_chunk(t) if chunk is None else chunk, t))
         part = b // shards  # episodes per shard
+        if group is None:
+            group = self.auto_group(part, chunk, views)
         group = group if 0 < group <= part and part % group == 0 else part
         groups = part // group
         num_chunks = -(-t // chunk)
@@ -252,12 +263,32 @@ class PolicyModel:
 
         return jax.tree.map(unsort, out)
 
+    def auto_group(self, part: int, chunk: int, views) -> int:
+        """The default episodes per group of `apply_batch`: 128 for `transformer` (an
+        accelerator's variant: wide kernels); for `fast` the largest divisor of `part`
+        (<= 128) whose chunk of attention weights, group x chunk x heads x candidates
+        float32 numbers, fits in 2 MiB (a core's L2 cache), the candidates those of the
+        widest view (N for recorded states, else K2). On a 2-core CPU, at N = 1,000 a
+        critic's gradient cost 155 us per decision in groups of 32 episodes and 86-104
+        in groups of 1 to 4; at N = 50 the rule keeps groups of 128."""
+        if self.model_config.variant != "fast":
+            return 128
+        widest = max(
+            self.env_config.num_customers if isinstance(v, State) else v.customer_nodes.shape[-1]
+            for v in views
+            if isinstance(v, State | Observation)
+        )
+        per_episode = chunk * self.model_config.num_heads * widest * 4  # bytes
+        fits = max(1, min(128, (2 << 20) // per_episode))
+        return max(g for g in range(1, fits + 1) if part % g == 0)
+
     def _observations(self, instance: Instance, view):
         """T observations [T, ...] of a view of one episode: the view itself, or for
         recorded states [T, ...] (instance None) their FO views in node order."""
         if not isinstance(view, State):
             return view
         env = VRPTW(self.env_config)
+        view = view.replace(status=view.status.astype(jnp.int32))  # `_episodes_pass` narrows it
         return jax.vmap(lambda s: env.observe_nodes(s.replace(instance=instance)))(view)
 
     def num_params(self, params: Params) -> int:

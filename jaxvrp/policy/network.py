@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from jaxvrp.env.padding import present_customers
 from jaxvrp.env.types import Instance, Observation
 from jaxvrp.policy import features as feats
 from jaxvrp.policy import nodes, slots
@@ -46,7 +47,7 @@ class EpisodeCache:
     critic_rows: tuple[jax.Array, ...] | None  # 2L x [N, D] (share_value=False), else None
     customer_xy: jax.Array  # [N, 2] float32, km
     ready: jax.Array  # [N] float32, minutes
-    due: jax.Array  # [N] float32, minutes
+    node_fixed: jax.Array  # [5, N] float32: `features.NodeDynamic.fixed` of the episode
 
 
 class PolicyNetwork(nn.Module):
@@ -107,7 +108,13 @@ class PolicyNetwork(nn.Module):
             critic_rows=critic,
             customer_xy=instance.customer_xy,
             ready=instance.ready,
-            due=instance.due,
+            node_fixed=feats.node_fixed(
+                instance.customer_xy,
+                instance.ready,
+                instance.due,
+                present_customers(instance),
+                self.scales,
+            ),
         )
 
     def decode(self, cache: EpisodeCache | None, obs: Observation) -> tuple[jax.Array, jax.Array]:
