@@ -2,7 +2,7 @@
 customers, starting from the expert's parameters with a learning rate that decays to 0
 (cosine), and compare them with the hand-written heuristics on the same fixed
 instances (greedy decoding, 95% confidence intervals). Writes the runs, a results table
-and the training plots under --out (default `quickstart/`). About 5 to 8 minutes on a
+and the training plots under --out (default `quickstart/`). About 5 minutes on a
 2-core CPU (docs/getting-started.md gives the figures of three seeds); rerunning it
 continues (or reuses) the runs already there.
 
