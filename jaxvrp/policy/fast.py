@@ -319,8 +319,8 @@ class LinearTokens(nn.Module):
             self.w_value = self.param("value_kernel", init, (self.features, self.dim))
 
     def scores(self, x, q: jax.Array) -> jax.Array:
-        """[T, H, n]: per-head q_h . k_i,h for tokens x [T, F, n] (or their linear parts,
-        `NodeDynamic`) and queries q [T, D]."""
+        """[T, H, n]: per-head q_h . k_i,h for tokens x [T, F, n] (or the same tokens held
+        as `NodeDynamic` or `OtherTokens`) and queries q [T, D]."""
         u = matmul(q, block_diagonal(self.w_key, self.heads), self.dtype)
         u = u.reshape(-1, self.heads, self.features)  # [T, H, F]
         if isinstance(x, NodeDynamic):
@@ -331,8 +331,9 @@ class LinearTokens(nn.Module):
         return self._contract(u, x)
 
     def read(self, x, w: jax.Array) -> jax.Array:
-        """[T, D]: every head's sum_i w[t, h, i] v_i,h for tokens x [T, F, n] (or their
-        linear parts, `NodeDynamic`) and weights w [T, H, n], heads side by side."""
+        """[T, D]: every head's sum_i w[t, h, i] v_i,h for tokens x [T, F, n] (or the same
+        tokens held as `NodeDynamic` or `OtherTokens`) and weights w [T, H, n], heads side
+        by side."""
         if isinstance(x, NodeDynamic):
             z = self._read_of_parts(x, w)
         elif isinstance(x, OtherTokens):  # rows 0-2, 3-7, 8, 9 (`DEPOT_ROWS`, `VEHICLE_ROWS`)
