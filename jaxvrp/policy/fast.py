@@ -263,16 +263,6 @@ def other_inputs(depot_in: jax.Array, veh_in: jax.Array, veh_mask: jax.Array) ->
     return OtherTokens(depot, jnp.where(veh_mask[:, None, :], veh, 0.0))
 
 
-def _rows(x: jax.Array, rows: tuple[int, ...]) -> jax.Array:
-    """x[..., rows] for sorted static rows, as slices of its runs (no gather)."""
-    runs, start = [], 0
-    for i in range(1, len(rows) + 1):
-        if i == len(rows) or rows[i] != rows[i - 1] + 1:
-            runs.append(x[..., rows[start] : rows[i - 1] + 1])
-            start = i
-    return jnp.concatenate(runs, axis=-1)
-
-
 def two_part_exp(a, a_mask, b, b_mask):
     """(e_a, e_b, total): the softmax over the concatenation of a [..., n] and b [..., m]
     (masked with `finfo.min` where their masks are False) as its numerators in two parts
@@ -326,8 +316,10 @@ class LinearTokens(nn.Module):
         if isinstance(x, NodeDynamic):
             return self._scores_of_parts(x, u)
         if isinstance(x, OtherTokens):
-            depot = jnp.sum(_rows(u, DEPOT_ROWS) * x.depot[:, None, :], -1, keepdims=True)
-            return jnp.concatenate([depot, self._contract(_rows(u, VEHICLE_ROWS), x.vehicles)], -1)
+            u_d = jnp.concatenate([u[..., :3], u[..., 8:9]], -1)  # `DEPOT_ROWS`
+            u_v = jnp.concatenate([u[..., 3:8], u[..., 9:]], -1)  # `VEHICLE_ROWS`
+            depot = jnp.sum(u_d * x.depot[:, None, :], -1, keepdims=True)
+            return jnp.concatenate([depot, self._contract(u_v, x.vehicles)], -1)
         return self._contract(u, x)
 
     def read(self, x, w: jax.Array) -> jax.Array:
