@@ -20,10 +20,12 @@ from jaxvrp.env.heuristics import (
 )
 from jaxvrp.env.instance_files import read_instance
 from jaxvrp.env.padding import pad_instance
+from jaxvrp.env.resample import resample_unknown
 from jaxvrp.env.rollout import Policy, Trajectory, batch_reset, rollout
 from jaxvrp.env.types import Instance, Observation, State, TimeStep
 from jaxvrp.env.validation import validate_instance
 from jaxvrp.eval import SweepConfig, k_sweep
+from jaxvrp.eval.lookahead import make_lookahead_policy
 from jaxvrp.policy.config import ModelConfig
 from jaxvrp.policy.model import (
     ModelPolicy,
@@ -84,6 +86,7 @@ __all__ = [
     "load_policy",
     "make_earliest_due_feasible",
     "make_greedy_policy",
+    "make_lookahead_policy",
     "make_nearest_feasible",
     "make_policy",
     "make_sampling_policy",
@@ -91,6 +94,7 @@ __all__ = [
     "pad_instance",
     "random_policy",
     "read_instance",
+    "resample_unknown",
     "rollout",
     "shipped_policies",
     "validate_instance",

@@ -271,6 +271,17 @@ def _view(text: str) -> tuple[int, int]:
     return k1, k2
 
 
+def _lookahead(text: str) -> tuple[int, int | None]:
+    """An S:C lookahead setting (C an int or 'all')."""
+    try:
+        s, c = text.split(":")
+        return int(s), None if c.strip().lower() == "all" else int(c)
+    except ValueError:
+        raise ValueError(
+            f"--lookahead takes S:C, S scenarios and C candidates (an int or 'all'); got {text!r}"
+        ) from None
+
+
 def add_sweep_options(parser) -> dict[str, tuple[str, object]]:
     """One option per `SweepConfig` field, its help and default the field's own; a bool
     that is on by default is turned off by `--no-NAME`. Returns {dest: (field, converter)}."""
@@ -295,6 +306,8 @@ def add_sweep_options(parser) -> dict[str, tuple[str, object]]:
         if f.name == "views":
             kwargs = {"nargs": "+", "metavar": "K1:K2"}
             convert = lambda values: tuple(_view(v) for v in values)  # noqa: E731
+        elif f.name == "lookahead":
+            kwargs, convert = {}, _lookahead
         else:
             kwargs, convert = _parser_for(hints[f.name])
         if f.metadata.get("metavar"):
@@ -422,6 +435,9 @@ def _render_parser(sub):
     p.add_argument("--seed", type=int, default=0, help="of the generated instance")
     p.add_argument("--k1", type=int, default=None, help="vehicles observed (default M-1)")
     p.add_argument("--k2", type=int, default=None, help="customers observed (default min(20, N))")
+    p.add_argument("--lookahead", default=None, metavar="S:C",
+                   help="play the policy with lookahead: S futures, C candidates (or 'all') "
+                   "at each decision (jaxvrp.make_lookahead_policy)")  # fmt: skip
     p.add_argument("--fps", type=float, default=2.0, help="frames (decisions) per second")
     p.add_argument("--out", type=Path, default=Path("episode.gif"), help=".gif or .html")
     p.set_defaults(handler=_render)
@@ -442,6 +458,7 @@ def _render(args) -> int:
         raise ValueError(f"--out must end in .gif or .html; got {args.out}")
     if args.fps <= 0:
         raise ValueError(f"--fps must be > 0; got {args.fps}")
+    lookahead = None if args.lookahead is None else _lookahead(args.lookahead)
     heuristic = args.policy in heuristic_policies(EnvConfig(num_customers=2, num_vehicles=2))
     trained = None
     if not heuristic:
@@ -475,7 +492,16 @@ def _render(args) -> int:
         from jaxvrp.policy.model import ModelPolicy
 
         loaded = load_for(args.policy, config)
-        policy = ModelPolicy(loaded.model, loaded.params, greedy=True, record_logits=False)
+        record = lookahead is not None  # the lookahead ranks by the logits
+        policy = ModelPolicy(loaded.model, loaded.params, greedy=True, record_logits=record)
+        carry_of = policy.init_carry
+    if lookahead is not None:
+        from jaxvrp.eval.lookahead import LookaheadPolicy
+
+        try:
+            policy = LookaheadPolicy(env, policy, *lookahead)
+        except ValueError as e:
+            raise ValueError(f"--lookahead: {e}") from None
         carry_of = policy.init_carry
     state, timestep = env.init(instance, k1, k2)
     state, timestep = jax.tree.map(lambda x: x[None], (state, timestep))
@@ -488,8 +514,13 @@ def _render(args) -> int:
     final, _, traj = play(jax.random.key(args.seed), state, timestep)
     frames = episode_frames(config, instance, take_instance(traj, 0), float(timestep.reward[0]))
     title = f"{args.policy}, N={n}, M={m}, k1={k1}, k2={k2}"
+    if lookahead is not None:
+        from jaxvrp.eval.lookahead import lookahead_label
+
+        title = f"{args.policy} + {lookahead_label(*lookahead)}, N={n}, M={m}, k1={k1}, k2={k2}"
     path = save_episode_animation(args.out, config, instance, frames, fps=args.fps, title=title)
-    print(f"wrote {path} ({len(frames)} frames; total reward {float(final.total_reward[0]):g})")
+    total = float(final.total_reward[0])
+    print(f"wrote {path} ({len(frames)} frames; total reward {total:g}): {title}")
     return 0
 
 

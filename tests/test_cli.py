@@ -103,3 +103,8 @@ def test_jaxvrp_render_writes_an_episode_and_names_bad_options(tmp_path, capsys)
     assert main([*args, "--out", str(tmp_path / "e.mp4")]) == 2
     assert main(["render", "no-such-policy", "--out", str(out)]) == 2
     assert "no-such-policy" in capsys.readouterr().err
+    html = tmp_path / "lookahead.html"
+    assert main([*args, "--k2", "3", "--lookahead", "2:2", "--out", str(html)]) == 0
+    assert html.exists() and "lookahead (2 scenarios, 2 candidates)" in capsys.readouterr().out
+    assert main([*args, "--lookahead", "0:2", "--out", str(html)]) == 2
+    assert "--lookahead: scenarios must be" in capsys.readouterr().err

@@ -376,6 +376,9 @@ def test_sweep_config_names_the_field_of_every_bad_value():
         ({"files": ()}, "files"),
         ({"files": ("a.txt",), "vehicles": (2, 3)}, "vehicles"),
         ({"labels": ("a", "a")}, "labels"),
+        ({"lookahead": (0, 2)}, "lookahead"),
+        ({"lookahead": (4, 0)}, "lookahead"),
+        ({"lookahead": (4,)}, "lookahead"),
     ]:
         with pytest.raises(ValueError, match=field):
             SweepConfig(**kwargs)
@@ -395,13 +398,17 @@ def test_jaxvrp_evaluate_has_one_option_per_sweep_config_field():
     argv = ["evaluate", "run", "--sizes", "20", "30", "--vehicles", "4", "--views", "1:2", "3:20"]
     argv += ["--file", "x.txt", "--speed-std", "0.1", "--no-baselines", "--hindsight", "0.5"]
     argv += ["--label", "mine", "--buffers", "40", "8", "--rolling-iterations", "3"]
-    config = sweep_config_from_args(parser.parse_args(argv))
+    config = sweep_config_from_args(parser.parse_args([*argv, "--lookahead", "16:all"]))
     assert config == SweepConfig(
         sizes=(20, 30), vehicles=(4,), views=((1, 2), (3, 20)), files=("x.txt",),
         speed_std=0.1, baselines=False, hindsight=(0.5,), labels=("mine",),
-        buffers=(40, 8), rolling_iterations=3,
+        buffers=(40, 8), rolling_iterations=3, lookahead=(16, None),
     )  # fmt: skip
-    for bad, flag in [(["--views", "1-2"], "--views: "), (["--vehicles", "x"], "--vehicles: ")]:
+    assert sweep_config_from_args(parser.parse_args(["evaluate", "r", "--lookahead", "4:2"])) == (
+        SweepConfig(lookahead=(4, 2))
+    )
+    for bad, flag in [(["--views", "1-2"], "--views: "), (["--vehicles", "x"], "--vehicles: "),
+                      (["--lookahead", "4"], "--lookahead: ")]:  # fmt: skip
         with pytest.raises(ValueError, match=flag):  # the option named as it is typed
             sweep_config_from_args(parser.parse_args(["evaluate", "run", *bad]))
 
@@ -420,3 +427,31 @@ def test_default_expert_is_the_one_a_run_was_trained_against(tmp_path):
     info = json.loads((run / "run.json").read_text())
     (run / "run.json").write_text(json.dumps({**info, "expert_dir": str(tmp_path / "gone")}))
     assert default_expert(str(run)) is None  # its expert no longer exists
+
+
+def test_sweep_with_lookahead_labels_it_and_runs_it_in_chunks_as_one_batch():
+    from jaxvrp import make_lookahead_policy
+    from jaxvrp.eval import make_evaluator
+    from jaxvrp.eval import sweep as sweep_module
+    from jaxvrp.eval.grid import View
+
+    instances = fixed_instances(SMALL, 5, SEED)
+    full = View("full", 2, 8)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sweep_module, "_PROGRAMS", {})
+        mp.setattr(sweep_module, "LOOKAHEAD_LANES", 8)  # 2 x 2 lanes each: chunks of 2
+        result = sweep_instances(
+            "s", SMALL, instances, [], views=[full], lookahead=(2, 2), progress=False, seed=4
+        )
+    (row,) = [r for r in result.rows if r["method"] == "earliest_due_feasible + lookahead"]
+    assert row["decoding"] == "lookahead (2 scenarios, 2 candidates)" and row["kind"] == "lookahead"
+    from jaxvrp.eval.report import method_name
+
+    assert method_name(row) == "earliest_due_feasible + lookahead (2 scenarios, 2 candidates)"
+    env = VRPTW(SMALL)
+    policy = make_lookahead_policy(env, heuristic_policies(SMALL)["earliest_due_feasible"], 2, 2)
+    k = jnp.full((5,), 2, jnp.int32), jnp.full((5,), 8, jnp.int32)
+    whole = jax.jit(make_evaluator(env, lambda _: policy))(None, jax.random.key(4), instances, *k)
+    np.testing.assert_array_equal(
+        result.rewards[("s", "earliest_due_feasible + lookahead", 2, 8)], whole["reward"]
+    )

@@ -25,6 +25,7 @@ from jaxvrp.env.heuristics import (
 )
 from jaxvrp.env.instance_files import read_instance
 from jaxvrp.env.padding import pad_instance
+from jaxvrp.env.resample import resample_unknown
 from jaxvrp.env.rollout import Policy, Trajectory, batch_reset, rollout
 from jaxvrp.env.types import Instance, Observation, State, TimeStep
 from jaxvrp.env.validation import validate_instance
@@ -53,6 +54,7 @@ __all__ = [
     "pad_instance",
     "random_policy",
     "read_instance",
+    "resample_unknown",
     "rollout",
     "validate_instance",
 ]

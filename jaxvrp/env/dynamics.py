@@ -119,6 +119,8 @@ class VRPTW:
             vehicle_avail=jnp.zeros((m,), jnp.float32),
             vehicle_done=~present_vehicles(instance),
             status=jnp.where(present, HIDDEN, ABSENT).astype(jnp.int32),
+            visited_by=jnp.full((n,), -1, jnp.int32),
+            returned=jnp.zeros((m,), bool),
             k1=k1,
             k2=k2,
             total_reward=jnp.zeros((), jnp.float32),
@@ -253,6 +255,9 @@ class VRPTW:
             vehicle_avail=jnp.where(is_v, avail, state.vehicle_avail),
             vehicle_done=jnp.where(is_v, done_v, state.vehicle_done),
             status=jnp.where(is_j, outcome, state.status),
+            visited_by=jnp.where(is_j, v, state.visited_by),
+            # Back to the depot from elsewhere (not a wait at it): the depot leg is driven.
+            returned=state.returned | (is_v & ~to_customer & ~wait),
         )
         return state, reward, allowed
 

@@ -9,6 +9,18 @@ from jaxvrp.env.config import EnvConfig
 from jaxvrp.env.types import Instance
 
 
+def sample_speeds(config: EnvConfig, key: jax.Array) -> jax.Array:
+    """[M, N+1] float32 speeds, one per (vehicle m, destination node n) pair:
+    N(V f_m, speed_std^2) clipped below at `min_speed_ratio` V (f_m the fleet's factors,
+    all 1 for a homogeneous fleet). Consumes `key`; `generate_instance` draws its speeds
+    with it, and `jaxvrp.resample_unknown` redraws the legs not yet driven."""
+    m, n, v = config.num_vehicles, config.num_customers, config.mean_speed
+    factors = jnp.asarray(config.fleet_factors, jnp.float32)[:, None]
+    noise = jax.random.normal(key, (m, n + 1))
+    speed = jnp.maximum(v * factors + config.speed_std * noise, config.min_speed_ratio * v)
+    return speed.astype(jnp.float32)
+
+
 def generate_instance(config: EnvConfig, key: jax.Array) -> Instance:
     """Samples one instance. Consumes `key`.
 
@@ -59,9 +71,7 @@ def generate_instance(config: EnvConfig, key: jax.Array) -> Instance:
     ready = jnp.where(has_tw, ready_tw, 0.0)
     due = jnp.where(has_tw, jnp.minimum(ready_tw + width, h), h)
 
-    factors = jnp.asarray(config.fleet_factors, jnp.float32)[:, None]
-    noise = jax.random.normal(keys[7], (m, n + 1))
-    speed = jnp.maximum(v * factors + config.speed_std * noise, config.min_speed_ratio * v)
+    speed = sample_speeds(config, keys[7])
 
     is_dynamic = jax.random.bernoulli(keys[8], config.dynamic_ratio, (n,))
     reveal_hi = jnp.where(has_tw, jnp.floor(ready), jnp.floor(h / 2)).astype(jnp.int32)

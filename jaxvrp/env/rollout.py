@@ -49,9 +49,10 @@ class Trajectory(NamedTuple):
     info: Any  # [T, ...] pytree returned by the policy; zeros after the end
     observation: Observation | None  # [T, ...] the acting vehicle's view, if recorded
     full_observation: Observation | None  # [T, ...] the FO view, if recorded
-    # [T, ...] the state at the decision with its instance left out (None), if recorded:
-    # the FO view of every decision at O(N + M) per step instead of observe_full's
-    # O(N) slots of features (rebuilt from it by `VRPTW.observe_nodes`)
+    # [T, ...] the state at the decision with its instance and its record of driven legs
+    # (`visited_by`, `returned`) left out (None), if recorded: the FO view of every
+    # decision at O(N + M) per step instead of observe_full's O(N) slots of features
+    # (rebuilt from it by `VRPTW.observe_nodes`)
     state: State | None
 
 
@@ -75,7 +76,9 @@ def rollout(
     `lax.scan`: steps after an episode's end are no-ops marked `valid = False` that
     record zeros (the policy's `info` and action included, see `Trajectory`), and once
     every episode of the batch has ended the remaining iterations skip the work (a
-    batch-level `lax.cond`, so the result is the same, only cheaper). Consumes `key`.
+    batch-level `lax.cond`, so the result is the same, only cheaper). Consumes `key`:
+    one key, split into one per episode, or those [B] keys themselves (a batch run in
+    parts then gets the keys of the whole).
     Returns the final state and timestep [B] and the trajectory [B, T]. Jit it at the
     call site. `record_observations`, `record_full_observations`, `record_states`: the
     trajectory keeps the acting vehicle's view, the FO view (`observe_full`), or the
@@ -83,7 +86,7 @@ def rollout(
     """
     num_steps = env.max_steps if num_steps is None else num_steps
     batch = state.time.shape[0]
-    instance_keys = jax.random.split(key, batch)
+    instance_keys = key if _is_key_batch(key) else jax.random.split(key, batch)
 
     def decide(key, state, timestep, carry):
         # Named scopes: the compiled program's op names say which part a kernel is of
@@ -109,7 +112,7 @@ def rollout(
             info=info,
             observation=timestep.observation if record_observations else None,
             full_observation=env.observe_full(state) if record_full_observations else None,
-            state=state.replace(instance=None) if record_states else None,
+            state=_recorded(state) if record_states else None,
         )
         return (next_state, next_timestep, carry), record
 
@@ -133,7 +136,7 @@ def rollout(
             full_observation=(
                 jax.vmap(env.observe_full)(state) if record_full_observations else None
             ),
-            state=state.replace(instance=None) if record_states else None,
+            state=_recorded(state) if record_states else None,
         )
         timestep = timestep.replace(
             reward=jnp.zeros_like(timestep.reward),
@@ -150,6 +153,18 @@ def rollout(
     # scan stacks time first: [T, B, ...] -> [B, T, ...]
     trajectory = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), trajectory)
     return state, timestep, trajectory
+
+
+def _is_key_batch(key: jax.Array) -> bool:
+    """`key` is [B] keys (typed) or [B, 2] (raw uint32), not one key."""
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return key.ndim == 1
+    return key.ndim == 2
+
+
+def _recorded(state: State) -> State:
+    """What a trajectory keeps of a state: all but the instance and the driven legs."""
+    return state.replace(instance=None, visited_by=None, returned=None)
 
 
 def episode_outcomes(final: State, trajectory: Trajectory) -> dict[str, jax.Array]:

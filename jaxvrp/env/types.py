@@ -44,6 +44,10 @@ class State:
     vehicle_avail: jax.Array  # [M] float32, minutes: when each vehicle is next free
     vehicle_done: jax.Array  # [M] bool: the vehicle takes no more decisions (padding: from t = 0)
     status: jax.Array  # [N] int32: customer status codes (jaxvrp.env.constants; ABSENT = padding)
+    # Which legs have been driven (a leg is a (vehicle, destination node) pair, whose speed
+    # the vehicle learns by driving it): what `jaxvrp.resample_unknown` must keep.
+    visited_by: jax.Array  # [N] int32: vehicle that drove to each customer, -1 if none yet
+    returned: jax.Array  # [M] bool: the vehicle has driven back to the depot at least once
     k1: jax.Array  # [] int32: number of other vehicles observed, 0 <= k1 <= min(K1, m-1)
     k2: jax.Array  # [] int32: number of customers observed, 1 <= k2 <= min(K2, n)
     total_reward: jax.Array  # [] float32: sum of every reward so far (init's included)

@@ -16,6 +16,7 @@ The hindsight reference and the rolling-horizon baseline need PyVRP
 from jaxvrp.eval.config import SweepConfig
 from jaxvrp.eval.evaluator import decoding_label, make_evaluator
 from jaxvrp.eval.grid import View, fixed_instances, k_grid
+from jaxvrp.eval.lookahead import LookaheadPolicy, lookahead_label, make_lookahead_policy
 from jaxvrp.eval.protocol import file_sweep, k_sweep
 from jaxvrp.eval.report import markdown_table, plot_sweep, write_sweep
 from jaxvrp.eval.results import EXPERT, HINDSIGHT, ROLLING, SweepResult
@@ -30,6 +31,7 @@ __all__ = [
     "ROLLING",
     "CompareWithExpert",
     "LoadedPolicy",
+    "LookaheadPolicy",
     "SweepConfig",
     "SweepResult",
     "View",
@@ -40,7 +42,9 @@ __all__ = [
     "k_grid",
     "k_sweep",
     "load_for",
+    "lookahead_label",
     "make_evaluator",
+    "make_lookahead_policy",
     "markdown_table",
     "mean_ci",
     "node_probabilities",

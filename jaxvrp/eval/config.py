@@ -26,7 +26,7 @@ def _field(default: Any, help: str, flag: str | None = None, metavar: str | None
 
 # The fields that hold sequences: given as any sequence (a list, an array), stored as tuples.
 _SEQUENCES = ("sizes", "vehicles", "files", "k2", "views", "labels", "hindsight",
-              "rolling_k2", "buffers")  # fmt: skip
+              "rolling_k2", "buffers", "lookahead")  # fmt: skip
 
 
 def _is_int(x) -> bool:
@@ -109,6 +109,14 @@ class SweepConfig:
         None, "also stop each re-plan after this many PyVRP iterations (reproducible runs)"
     )
     workers: int = _field(1, "processes for the PyVRP solves (hindsight, rolling horizon)")
+    lookahead: tuple[int, int | None] | None = _field(
+        None,
+        "lookahead at decision time (jaxvrp.make_lookahead_policy) over the FO expert, every "
+        "run and the earliest-due rule, at the full view: S:C = S futures of what is not "
+        "known, C candidate actions ('all': every valid one); labelled 'lookahead (S "
+        "scenarios, C candidates)' in every output",
+        metavar="S:C",
+    )
     # How it runs (the same results whatever these are).
     buffers: tuple[int, int] | None = _field(
         None,
@@ -184,6 +192,15 @@ class SweepConfig:
             if not self.views or bad:
                 raise ValueError(
                     f"views must be (k1, k2) pairs with k1 >= 0 and k2 >= 1; got {self.views}"
+                )
+        if self.lookahead is not None:
+            ok = len(self.lookahead) == 2 and _is_int(self.lookahead[0])
+            ok = ok and self.lookahead[0] >= 1
+            c = self.lookahead[1] if len(self.lookahead) == 2 else None
+            if not (ok and (c is None or (_is_int(c) and c >= 1))):
+                raise ValueError(
+                    "lookahead must be (scenarios, candidates) with scenarios an int >= 1 and "
+                    f"candidates an int >= 1 or None (every valid action); got {self.lookahead}"
                 )
         if self.buffers is not None:
             if len(self.buffers) != 2:

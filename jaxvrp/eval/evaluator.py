@@ -32,7 +32,9 @@ def decoding_label(kind: str, samples: int) -> str:
     return {"baseline": "rule", "rolling": "online re-planning"}.get(kind, "clairvoyant")
 
 
-def make_evaluator(env: VRPTW, build: Callable[[Any], Any], samples: int = 1) -> Callable:
+def make_evaluator(
+    env: VRPTW, build: Callable[[Any], Any], samples: int = 1, chunk: int | None = None
+) -> Callable:
     """`run(params, key, instances [I], k1 [I], k2 [I]) -> {name: [I]}` (unjitted): the
     episodes on `instances`, with per-instance views, of the rollout policy
     `build(params)` (an object with `__call__` and, if it has a per-episode cache,
@@ -40,9 +42,15 @@ def make_evaluator(env: VRPTW, build: Callable[[Any], Any], samples: int = 1) ->
     program. Keys: those of `episode_outcomes` (reward, served, late, expired,
     decisions, invalid), and tv_sum, tv_max where the policy records `tv`. With
     `samples` S > 1 the best of S episodes per instance (the policy must sample),
-    decisions and TV over all S."""
+    decisions and TV over all S. With `chunk` the instances run `chunk` at a time
+    (`lax.map`; the last chunk filled with copies of the last instance, whose results
+    are dropped): the same results in less memory."""
     if not (isinstance(samples, int) and samples >= 1):
         raise ValueError(f"samples must be an int >= 1; got {samples!r}")
+    if chunk is not None and not (isinstance(chunk, int) and chunk >= 1):
+        raise ValueError(f"chunk must be an int >= 1 or None; got {chunk!r}")
+    if chunk is not None and samples > 1:
+        raise ValueError("chunk runs greedy episodes (samples = 1)")
 
     def once(params, key, instances, k1, k2):
         policy = build(params)
@@ -56,6 +64,20 @@ def make_evaluator(env: VRPTW, build: Callable[[Any], Any], samples: int = 1) ->
         return out
 
     def run(params, key, instances, k1, k2):
+        num = k1.shape[0]
+        if chunk is None or chunk >= num:
+            return best_of(params, key, instances, k1, k2)
+        # Each instance's key is its own (the rollout splits one key by instance), so
+        # chunks get the slices of the keys the whole batch would have used.
+        keys = jax.random.split(key, num)  # rollout takes them as they are
+        parts = -(-num // chunk)
+        fill = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], parts * chunk - num, 0)])  # noqa: E731
+        split = lambda x: fill(x).reshape(parts, chunk, *x.shape[1:])  # noqa: E731
+        args = jax.tree.map(split, (keys, instances, k1, k2))
+        outs = jax.lax.map(lambda a: once(params, *a), args)
+        return jax.tree.map(lambda x: x.reshape(parts * chunk, *x.shape[2:])[:num], outs)
+
+    def best_of(params, key, instances, k1, k2):
         if samples == 1:
             return once(params, key, instances, k1, k2)
         outs = jax.lax.map(

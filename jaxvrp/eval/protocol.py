@@ -133,6 +133,7 @@ def sweep_set(
         baselines=settings.baselines, hindsight=hs, seed=settings.seed,
         progress=settings.progress, num_devices=settings.num_devices, rolling=rolling,
         rolling_views=rolling_views, cache_dir=plan.cache_dir, set_sizes=set_sizes,
+        lookahead=settings.lookahead,
     )  # fmt: skip
     return SweepResult(result.rows, result.rewards, timings + result.timings)
 

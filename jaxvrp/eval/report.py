@@ -26,6 +26,8 @@ def method_name(row: dict[str, Any]) -> str:
     choice made with hindsight (best of S on the same realised speeds), so that it never
     stands beside online methods unlabelled."""
     decoding = row.get("decoding", "")
+    if decoding.startswith("lookahead"):  # "<base> + lookahead (S scenarios, C candidates)"
+        return row["method"] + decoding[len("lookahead") :]
     return f"{row['method']} [{decoding}]" if "hindsight" in decoding else row["method"]
 
 

@@ -38,6 +38,7 @@ from jaxvrp.eval.evaluator import (
 )
 from jaxvrp.eval.grid import View, k_grid
 from jaxvrp.eval.hindsight import fingerprint
+from jaxvrp.eval.lookahead import LookaheadPolicy, lookahead_label
 from jaxvrp.eval.results import (
     EXPERT,
     HINDSIGHT,
@@ -48,10 +49,13 @@ from jaxvrp.eval.results import (
     summarise,
 )
 from jaxvrp.eval.runs import LoadedPolicy
+from jaxvrp.policy.model import ModelPolicy
 
 # Compiled evaluators by (buffers' config, method, samples, batch, devices, the instances'
 # pytree: padded or not): see `sweep_instances`.
 _PROGRAMS: dict[tuple, Any] = {}
+# Continuations a lookahead's episodes run at once (instances x candidates x scenarios).
+LOOKAHEAD_LANES = 4096
 
 
 def sweep_instances(
@@ -72,6 +76,7 @@ def sweep_instances(
     rolling_views: Sequence[View] = (),
     cache_dir: str | os.PathLike | None = None,
     set_sizes: tuple[int, int] | None = None,
+    lookahead: tuple[int, int | None] | None = None,
 ) -> SweepResult:
     """The sweep of `policies` (and the expert, the heuristics unless `baselines` is
     False, and a precomputed hindsight result {reward, served, late, expired} [I]) on
@@ -88,6 +93,13 @@ def sweep_instances(
     of size n, m (`jaxvrp.env.padding`); rows then name the set's own sizes. Compiled
     programs are kept across calls (keyed by the buffers, the method and the batch),
     so sets of any sizes padded into the same buffers share them.
+
+    `lookahead` (S, C): `jaxvrp.make_lookahead_policy` with S scenarios and C candidates
+    (None: every valid action) over the expert, every policy and (with `baselines`) the
+    earliest-due rule, each greedy, at the full view only (a central dispatcher: its
+    futures hold the whole known state, whatever its base sees), as methods named
+    "<base> + lookahead". Its episodes run `LOOKAHEAD_LANES` continuations at a time
+    (instances in chunks: `lax.map`), so that memory does not grow with S x C x I.
 
     With `num_devices` > 1 the instances are split over that many devices
     (`jaxvrp.parallel`; the set padded with copies of its last instance to a multiple
@@ -149,6 +161,8 @@ def sweep_instances(
     if baselines:  # deterministic except `random`, which samples from `seed`
         for name, h in heuristic_policies(cfg).items():
             jobs.append((name, "baseline", name, lambda _, h=h: h, None, views, 1))
+    if lookahead is not None:
+        jobs += _lookahead_jobs(env, lookahead, expert, policies, baselines, View("full", m - 1, n))
     if rolling is not None and rolling_views:
         program = (ROLLING, rolling)
         jobs.append((ROLLING, "baseline", program, lambda _: rolling, None, list(rolling_views), 1))
@@ -163,7 +177,12 @@ def sweep_instances(
         t0 = time.perf_counter()
         program = (cfg, program, job_samples, batch, num_devices, jax.tree.structure(instances))
         if program not in _PROGRAMS:  # one compile per model and buffers, shared by runs
-            run = make_evaluator(env, build, job_samples)
+            chunk = None
+            if kind == "lookahead":
+                scenarios, candidates = lookahead
+                lanes = scenarios * (n + 1 if candidates is None else candidates)
+                chunk = max(1, min(batch // num_devices, LOOKAHEAD_LANES // lanes))
+            run = make_evaluator(env, build, job_samples, chunk=chunk)
             _PROGRAMS[program] = jax.jit(run).lower(params, key, instances, k, k).compile()
         compiled = _PROGRAMS[program]
         compile_s = time.perf_counter() - t0
@@ -195,8 +214,10 @@ def sweep_instances(
                     "axis": view.axis,
                     "k1": view.k1,
                     "k2": view.k2,
-                    "decoding": decoding_label(
-                        "rolling" if label == ROLLING else kind, job_samples
+                    "decoding": (
+                        lookahead_label(*lookahead)
+                        if kind == "lookahead"
+                        else decoding_label("rolling" if label == ROLLING else kind, job_samples)
                     ),
                     **summarise(res),
                 }
@@ -243,6 +264,33 @@ def sweep_instances(
         rows.append(row)
     add_ratios(rows)
     return SweepResult(rows, rewards, timings)
+
+
+def _lookahead_jobs(env, lookahead, expert, policies, baselines, full_view) -> list[tuple]:
+    """The sweep's jobs of `lookahead` (S, C) over the expert, the policies and the
+    earliest-due rule (see `sweep_instances`)."""
+    scenarios, candidates = lookahead
+
+    def over(make_base):
+        return lambda params: LookaheadPolicy(env, make_base(params), scenarios, candidates)
+
+    def learned(model, view):
+        return over(lambda params: ModelPolicy(model, params, view=view, greedy=True))
+
+    setting = ("lookahead", scenarios, candidates)
+    jobs = []
+    if expert is not None:
+        build = learned(expert.model, "fo")
+        jobs.append((f"{EXPERT} + lookahead", "lookahead", (*setting, "fo", expert.model), build,
+                     expert.params, [full_view], 1))  # fmt: skip
+    for p in policies:
+        jobs.append((f"{p.label} + lookahead", "lookahead", (*setting, "po", p.model),
+                     learned(p.model, "po"), p.params, [full_view], 1))  # fmt: skip
+    if baselines:
+        rule = heuristic_policies(env.config)["earliest_due_feasible"]
+        jobs.append(("earliest_due_feasible + lookahead", "lookahead", (*setting, "edd"),
+                     over(lambda _: rule), None, [full_view], 1))  # fmt: skip
+    return jobs
 
 
 def _rolling_view(rolling, config, cache_dir, set_name, view, instances, compute):
