@@ -39,6 +39,7 @@ from jaxvrp.eval.lookahead import LookaheadPolicy, lookahead_label
 from jaxvrp.policy.model import ModelPolicy
 
 ROOT = Path(__file__).resolve().parent
+ANCHOR = [None]  # the matmul anchor of this invocation, written into every row it adds
 # The best learned FO expert per setting with the full view (RESULTS.md, "The headline"),
 # as shipped, with its label in the reference folder.
 EXPERTS = {
@@ -73,6 +74,15 @@ def reference(n: int, m: int, expert_label: str) -> dict:
     }
 
 
+def other_rolling(folder: Path, n: int, m: int) -> tuple[str, np.ndarray, float]:
+    """(method, rewards [I], ms per re-plan) of the rolling horizon in a sweep folder."""
+    tag = f"N={n}, M={m}"
+    timings = json.loads((folder / "sweep.json").read_text())["timings"]
+    rh = next(t for t in timings if t["set"] == tag and t["method"] == "rolling_horizon")
+    rewards = np.load(folder / "rewards.npz")[f"{tag}|rolling_horizon|{m - 1}|{n}"]
+    return f"rolling horizon ({rh['time_limit_s']:g} s)", rewards, 1000 * rh["seconds_per_replan"]
+
+
 def run_setting(env, policy, instances, lanes_per_instance, lanes, seed=0):
     """(rewards [I], decisions, compile s, run s, chunk) of one policy on the instances."""
     num = int(instances.ready.shape[0])
@@ -94,17 +104,21 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--settings", nargs="+", default=["50:5", "100:10", "100:5", "50:10"])
     p.add_argument("--instances", type=int, default=200)
-    p.add_argument("--scenarios", nargs="+", type=int, default=[4, 16, 64])
-    p.add_argument("--candidates", nargs="+", default=["2", "4", "all"])
-    p.add_argument("--bases", nargs="+", default=["expert", "edd"], choices=["expert", "edd"])
+    p.add_argument("--scenarios", nargs="*", type=int, default=[4, 16, 64])
+    p.add_argument("--candidates", nargs="*", default=["2", "4", "all"])
+    p.add_argument("--bases", nargs="*", default=["expert", "edd"], choices=["expert", "edd"])
     p.add_argument("--depth", type=int, default=None, help="continue for this many decisions")
     p.add_argument("--lanes", type=int, default=4096, help="continuations run at once")
     p.add_argument("--out", type=Path, default=ROOT / "results/lookahead")
+    p.add_argument("--rolling", nargs="*", type=Path, default=[],
+                   help="more sweep folders with the rolling horizon on the same instances "
+                   "(other time limits), each added as a row")  # fmt: skip
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "lookahead.json"
     results = json.loads(path.read_text()) if path.exists() else {"rows": []}
-    results.update(machine=machine_info(), anchor_matmul_gflops=matmul_peak(1024))
+    anchor = ANCHOR[0] = matmul_peak(1024)  # this invocation's: every row keeps its run's
+    results.update(machine=machine_info(), anchor_matmul_gflops=anchor)
     done = {(r["N"], r["M"], r["method"]) for r in results["rows"]}
 
     def save():
@@ -127,19 +141,20 @@ def main(argv=None) -> int:
         # The greedy methods, re-played: the same instances as the reference folder.
         for name, (title, policy) in bases.items():
             rewards, decisions, c, r, chunk = run_setting(env, policy, instances, 1, 10**9)
-            same = np.array_equal(rewards, ref[name][:num])
-            check = "same" if same else "DIFFERENT"
-            print(f"N={n} M={m} {title}: {rewards.mean():.2f} (the reference folder's "
-                  f"per-instance rewards: {check})", flush=True)  # fmt: skip
+            differ = int(np.sum(rewards != ref[name][:num]))
+            folder_mean = ref[name][:num].mean()
+            print(f"N={n} M={m} {title}: {rewards.mean():.2f}; the reference folder's "
+                  f"{folder_mean:.2f}, {differ} of {num} instances differ", flush=True)  # fmt: skip
             if (n, m, title) not in done:
                 results["rows"].append(
                     row(n, m, title, "greedy", rewards, decisions, c, r, num, ref)
                 )
-        for method, values, ms in (
-            ("rolling horizon (0.02 s)", ref["rolling"],
-             1000 * ref["rolling_s_per_replan"]),
+        references = [
+            ("rolling horizon (0.02 s)", ref["rolling"], 1000 * ref["rolling_s_per_replan"]),
             ("hindsight", ref["hindsight"], None),
-        ):  # fmt: skip
+        ]
+        references += [other_rolling(folder, n, m) for folder in args.rolling]
+        for method, values, ms in references:
             if (n, m, method) not in done:
                 r = row(n, m, method, "reference", values[:num], 0, 0, 0, num, ref)
                 results["rows"].append({**r, "ms_per_decision": ms})
@@ -160,9 +175,9 @@ def main(argv=None) -> int:
                         env, policy, instances, s * width, args.lanes
                     )
                     r = row(n, m, method, "lookahead", rewards, decisions, comp, run_s, chunk, ref)
-                    base_rewards = ref["edd"] if name == "edd" else ref["expert"]
-                    r["minus_base"] = paired(rewards, base_rewards[:num])
-                    r.update(base=name, scenarios=s, candidates=c, depth=args.depth)
+                    r.update(base=name, base_method=title, scenarios=s, candidates=c,
+                             depth=args.depth)  # fmt: skip
+                    r["minus_base"] = minus_base(results, r)
                     results["rows"].append(r)
                     save()
                     d = r["minus_rolling"]
@@ -183,17 +198,31 @@ def row(n, m, method, kind, rewards, decisions, compile_s, run_s, batch, ref) ->
         "decisions": decisions, "compile_s": compile_s, "run_s": run_s,
         "ms_per_decision": 1000 * run_s / decisions if decisions else None,
         "batch": batch, "instances": num, "reference": ref["folder"],
+        "anchor_matmul_gflops": ANCHOR[0], "date_utc": stamp()["date_utc"],
         "rewards": [float(x) for x in rewards],
     }  # fmt: skip
 
 
+def minus_base(results: dict, r: dict) -> tuple[float, float] | None:
+    """A lookahead row's paired difference to its base played greedily here."""
+    for g in results["rows"]:
+        if (g["N"], g["M"], g["method"], g["kind"]) == (r["N"], r["M"], r["base_method"], "greedy"):
+            return paired(r["rewards"], g["rewards"])
+    return None
+
+
 def write_table(results: dict, out: Path) -> None:
+    for r in results["rows"]:
+        if r["kind"] == "lookahead":
+            r.setdefault("base_method", r["method"].split(" + ")[0])
+            r["minus_base"] = minus_base(results, r)
     lines = [
         f"Measured {results['stamp']['date_utc']} at revision {results['stamp']['revision']} "
-        f"on {results['stamp']['host']}; one process on both cores (XLA's threads), matmul "
-        f"anchor {results['anchor_matmul_gflops']:.0f} GFLOP/s same run. ms/decision: wall "
-        "time of the run over its decisions, instances in chunks of `batch` (the rolling "
-        "horizon: seconds per re-plan, one core per worker process). Paired 95% intervals.",
+        f"on {results['stamp']['host']}; one process on both cores (XLA's threads); each "
+        "row's run has its matmul anchor (GFLOP/s, same process) in lookahead.json. "
+        "ms/decision: wall time of the run over its decisions, instances in chunks of "
+        "`batch` (the rolling horizon: seconds per re-plan, one core per worker process). "
+        "Paired 95% intervals.",
         "",
         "| N | M | method | reward | - rolling horizon (0.02 s) | - base | ms/decision | batch "
         "| compile s |",
@@ -214,31 +243,49 @@ def write_table(results: dict, out: Path) -> None:
 
 
 def plot_fronts(results: dict, out: Path) -> None:
+    """One figure per setting: reward (95% CI) against ms per decision, log scale; the
+    lookahead points labelled S/C, coloured by base; the hindsight plan as a line."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    colours = {"expert": "tab:blue", "edd": "tab:orange"}
     for n, m in sorted({(r["N"], r["M"]) for r in results["rows"]}):
         rows = [r for r in results["rows"] if (r["N"], r["M"]) == (n, m)]
-        fig, ax = plt.subplots(figsize=(7, 4.5))
+        fig, ax = plt.subplots(figsize=(7.5, 4.8))
+        seen = set()
         for r in rows:
             if r["ms_per_decision"] is None:
-                ax.axhline(r["mean"], color="grey", ls=":", lw=1)
-                ax.annotate(r["method"], (ax.get_xlim()[0], r["mean"]), fontsize=7, color="grey")
+                ax.axhline(
+                    r["mean"], color="grey", ls=":", lw=1, label=f"{r['method']} (clairvoyant)"
+                )
                 continue
-            style = {"greedy": "ks", "reference": "r^"}.get(
-                r["kind"], "o" if r.get("base") == "expert" else "d"
-            )
-            ax.errorbar(r["ms_per_decision"], r["mean"], yerr=r["ci95"], fmt=style, ms=4,
-                        capsize=2, alpha=0.8)  # fmt: skip
-            short = r["method"].replace(" scenarios", "S").replace(" candidates", "C")
-            ax.annotate(short, (r["ms_per_decision"], r["mean"]), fontsize=6,
-                        xytext=(3, 2), textcoords="offset points")  # fmt: skip
+            if r["kind"] == "lookahead":
+                group = f"lookahead over {r['base_method']}"
+                colour, marker = colours[r["base"]], "o"
+                text = f"{r['scenarios']}/{'all' if r['candidates'] is None else r['candidates']}"
+                text += "" if r.get("depth") is None else f"/d{r['depth']}"
+            elif r["kind"] == "greedy":
+                group, colour, marker, text = r["method"], "black", "s", ""
+            else:
+                group, colour, marker, text = r["method"], "tab:red", "^", ""
+            ax.errorbar(r["ms_per_decision"], r["mean"], yerr=r["ci95"], fmt=marker,
+                        color=colour, ms=5, capsize=2,
+                        label=None if group in seen else group)  # fmt: skip
+            seen.add(group)
+            if r["kind"] == "greedy":
+                ax.annotate(r["method"], (r["ms_per_decision"], r["mean"]), fontsize=7,
+                            xytext=(4, -10), textcoords="offset points")  # fmt: skip
+            elif text:
+                ax.annotate(text, (r["ms_per_decision"], r["mean"]), fontsize=7,
+                            xytext=(4, 3), textcoords="offset points")  # fmt: skip
         ax.set_xscale("log")
-        ax.set_xlabel("ms per decision (this CPU; log scale)")
+        ax.set_xlabel("ms per decision on this CPU (log scale); lookahead points: S/C")
         ax.set_ylabel(f"mean total reward, {rows[0]['instances']} instances")
         ax.set_title(f"N = {n}, M = {m}: reward against decision time")
+        ax.legend(fontsize=7, loc="lower right")
+        ax.grid(alpha=0.3)
         fig.tight_layout()
         fig.savefig(out / f"front_N{n}_M{m}.png", dpi=130)
         plt.close(fig)

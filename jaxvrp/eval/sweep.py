@@ -180,7 +180,8 @@ def sweep_instances(
             chunk = None
             if kind == "lookahead":
                 scenarios, candidates = lookahead
-                lanes = scenarios * (n + 1 if candidates is None else candidates)
+                slots = cfg.num_customers + 1  # the buffers' action slots
+                lanes = scenarios * (slots if candidates is None else min(candidates, slots))
                 chunk = max(1, min(batch // num_devices, LOOKAHEAD_LANES // lanes))
             run = make_evaluator(env, build, job_samples, chunk=chunk)
             _PROGRAMS[program] = jax.jit(run).lower(params, key, instances, k, k).compile()
