@@ -66,9 +66,10 @@ def _parser_for(hint):
 def _choices() -> dict[tuple[str, str], tuple[str, ...]]:
     """The allowed values of the string fields that have a fixed set of them."""
     from jaxvrp.policy.config import MATMUL_DTYPES, VARIANTS
-    from jaxvrp.train.config import DIVERGENCES, LR_SCHEDULES
+    from jaxvrp.train.config import BASELINES, DIVERGENCES, LR_SCHEDULES
 
     return {
+        ("TrainConfig", "baseline"): BASELINES,
         ("TrainConfig", "divergence"): DIVERGENCES,
         ("TrainConfig", "lr_schedule"): LR_SCHEDULES,
         ("ModelConfig", "variant"): (*VARIANTS, "auto"),

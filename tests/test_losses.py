@@ -45,6 +45,30 @@ def test_advantages_and_value_loss_against_the_returns():
     np.testing.assert_allclose(grad, jnp.where(VALID, -2 * adv / 7, 0.0), rtol=1e-6)
 
 
+def test_shared_baselines_compare_each_episode_with_the_other_episodes_of_its_instance():
+    # groups of 3 consecutive entries: each gets the mean of the other two
+    x = jnp.array([1.0, 2.0, 6.0, 0.0, -3.0, 3.0])
+    np.testing.assert_array_equal(losses.leave_one_out_mean(x, 3), [4, 3.5, 1.5, 0, 1.5, -1.5])
+    # four episodes, two per instance; returns G = R_0 = 2, 1 | 4, 0 (dead steps: garbage)
+    reward = jnp.array([[1.0, -1, 2, 9], [0, 1, 9, 9], [4, 0, 0, 0], [0, 9, 9, 9]])
+    valid = jnp.array([[1, 1, 1, 0], [1, 1, 0, 0], [1, 1, 1, 1], [1, 0, 0, 0]], bool)
+    returns = losses.reward_to_go(reward, valid)
+    adv = losses.shared_advantages(returns, valid, 2)
+    live = np.asarray(valid, np.float32)
+    np.testing.assert_array_equal(adv, live * np.array([[1.0], [-1], [4], [-4]]))
+    # with the critic: R_t - V_t - (G_j - V_0^j) of the other episode j
+    values = jnp.array(
+        [[0.5, 0.0, 1.0, jnp.nan], [2.0, 0.0, jnp.inf, 0], [1, 1, 1, 1], [3, 0, 0, 0]]
+    )
+    both = losses.shared_advantages(returns, valid, 2, values)
+    # episode 0: R = 2, 1, 2; the other's G - V_0 = 1 - 2 = -1; episode 1: R = 1, 1; c = 1.5
+    # episode 2: R = 4, 0, 0, 0; c = 0 - 3 = -3; episode 3: R = 0; c = 4 - 1 = 3
+    np.testing.assert_array_equal(
+        both,
+        [[2.5, 2.0, 2.0, 0], [-2.5, -0.5, 0, 0], [6.0, 2.0, 2.0, 2.0], [-6.0, 0, 0, 0]],
+    )
+
+
 def test_policy_gradient_loss_is_the_masked_mean_and_stops_the_advantage_gradient():
     log_prob = jnp.log(jnp.array([[0.5, 0.25, 1.0, 0.1, 0.1], [0.5, 0.5, 0.5, 0.5, 0.5]]))
     adv = jnp.array([[2.0, -1.0, 3.0, 0.0, 0.0], [1.0, 1.0, 1.0, 1.0, 0.0]])

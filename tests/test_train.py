@@ -264,6 +264,80 @@ def test_the_loss_is_composed_as_the_spec_writes_it(stage_name):
     assert float(loss) == float(m["loss"]) == pytest.approx(expected, rel=1e-5)
 
 
+@pytest.mark.parametrize("baseline", ["shared", "both"])
+def test_the_shared_baselines_enter_the_loss_as_written(baseline):
+    config = TrainConfig.preset(
+        "cpu", "expert", env=EnvConfig(num_customers=N, num_vehicles=M), batch_size=2,
+        rollouts_per_instance=2, baseline=baseline, return_scale=10.0, beta2=0.5,
+        normalize_advantages=False,
+    )  # fmt: skip
+    # two episodes of one instance, uniform pi over 3 slots: rewards 1, 2 | 1 (G = 3 | 1)
+    fixed = _FixedModel(jnp.zeros((2, 3, 3)), jnp.asarray([[0.1, 0.2, 0.0], [0.3, 0.0, 0.0]]))
+    stage = dataclasses.replace(Stage.create(config), model=fixed)
+    traj = _hand_batch()
+    traj.valid = jnp.asarray([[True, True, False], [True, False, False]])
+    traj.reward = jnp.asarray([[1.0, 2.0, 0.0], [1.0, 0.0, 0.0]])
+    traj.action = jnp.asarray([[0, 1, 0], [2, 0, 0]])
+    loss, m = stage.loss(None, None, traj, None, jnp.asarray(0.0))
+    if baseline == "shared":  # A = G - the other's G: +2, +2 | -2
+        adv = np.array([2.0, 2.0, -2.0])
+    else:  # R - 10 V - (the other's G - 10 V_0): 3-1-(1-3), 2-2-(1-3) | 1-3-(3-1)
+        adv = np.array([4.0, 2.0, -4.0])
+    assert float(m["pg_loss"]) == pytest.approx(np.log(3.0) * adv.mean(), rel=1e-5)
+    # the critic still learns R / 10: (0.3-0.1)^2, (0.2-0.2)^2, (0.1-0.3)^2
+    assert float(m["value_loss"]) == pytest.approx(0.08 / 3, rel=1e-4)
+    assert float(loss) == pytest.approx(float(m["pg_loss"]) + 0.5 * 0.08 / 3, rel=1e-5)
+
+
+def test_shared_rollouts_play_each_instance_k_times_under_the_map_symmetries():
+    config = TrainConfig.preset(
+        "cpu", "mapg", env=EnvConfig(num_customers=N, num_vehicles=M), batch_size=16,
+        rollouts_per_instance=8, augment=True, baseline="both", k2_range=(3, 6),
+        model=ModelConfig.small(variant="fast", embed_dim=32, ff_dim=64),
+    )  # fmt: skip
+    stage = Stage.create(config)
+    instances, k1, k2 = jax.jit(stage.instances)(jax.random.key(0), jax.random.key(1))
+    chex.assert_shape(instances.customer_xy, (16, N, 2))
+    g = config.env.grid_size
+    for i in range(2):  # 2 instances, each 8 consecutive copies
+        rows = slice(8 * i, 8 * i + 8)
+        first = jax.tree.map(lambda x, i=i: x[8 * i], instances)
+        for name in ("ready", "due", "service", "has_tw", "price", "reveal", "speed"):
+            np.testing.assert_array_equal(
+                getattr(instances, name)[rows], getattr(first, name)[None].repeat(8, 0)
+            )
+        assert len(set(np.asarray(k1[rows]))) == 1 and len(set(np.asarray(k2[rows]))) == 1
+        xy = np.concatenate([instances.depot_xy[rows, None], instances.customer_xy[rows]], 1)
+        images = {tuple(x.ravel()) for x in xy}
+        assert len(images) == 8  # eight different maps
+        x, y = xy[0, :, 0], xy[0, :, 1]
+        expected = [(x, y), (g - x, y), (x, g - y), (g - x, g - y),
+                    (y, x), (g - y, x), (y, g - x), (g - y, g - x)]  # fmt: skip
+        for j, (ex, ey) in enumerate(expected):
+            np.testing.assert_array_equal(xy[j], np.stack([ex, ey], -1))
+        dist = np.linalg.norm(xy[:, :, None] - xy[:, None, :], axis=-1)
+        np.testing.assert_array_equal(dist, dist[:1].repeat(8, 0))  # the same distances
+    assert set(np.asarray(k2)) <= set(range(3, 7)) and set(np.asarray(k1)) == {M - 1}
+    # the same day: a rule that reads distances only plays every image alike
+    env = stage.env
+    states, timesteps = jax.vmap(env.init)(instances, k1, k2)
+    rule = make_nearest_feasible(config.env)
+    final, _, traj = jax.jit(lambda s, t: rollout(env, rule, jax.random.key(0), s, t))(
+        states, timesteps
+    )
+    for i in range(2):
+        rows = slice(8 * i, 8 * i + 8)
+        assert len(set(np.asarray(final.total_reward[rows]))) == 1
+        np.testing.assert_array_equal(traj.action[rows], traj.action[8 * i][None].repeat(8, 0))
+    # one iteration trains on the K copies: finite, and the parameters move
+    state = stage.init(jax.random.key(2))
+    before = jax.tree.map(np.asarray, state.params)
+    new, metrics = jax.jit(stage.update)(state)
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+    moved = jax.tree.map(lambda a, b: np.any(a != np.asarray(b)), before, new.params)
+    assert any(jax.tree.leaves(moved))
+
+
 def test_logged_totals_first_beta1_step_and_the_divergence_choice(macopo_run):
     out, config = macopo_run
     rows = read_metrics(out)
@@ -432,9 +506,22 @@ def test_bad_config_values_stop_with_the_field_named():
         ({"lr_schedule": "step"}, "lr_schedule"),
         ({"num_devices": 0}, "num_devices"),
         ({"batch_size": 6, "num_devices": 4}, "num_devices"),
+        ({"baseline": "greedy"}, "baseline"),
+        ({"augment": 1}, "augment"),
+        ({"rollouts_per_instance": 0}, "rollouts_per_instance"),
+        ({"baseline": "shared"}, "rollouts_per_instance"),
     ]:
         with pytest.raises(ValueError, match=rf"TrainConfig\.{field}"):
             TrainConfig(env=env, **kwargs)
+    # K must divide each device's share of the batch: the message names both
+    with pytest.raises(
+        ValueError, match=r"rollouts_per_instance .*device_batch_size .* 8 / 2 = 4\)"
+    ):
+        TrainConfig(env=env, batch_size=8, num_devices=2, rollouts_per_instance=8)
+    assert (
+        TrainConfig(env=env, batch_size=8, num_devices=2, rollouts_per_instance=4).num_instances
+        == 2
+    )
     with pytest.raises(ValueError, match=r"TrainConfig\.k2_range must be None for stage 'expert'"):
         TrainConfig(env=env, stage="expert", k2_range=(3, 4))
     with pytest.raises(ValueError, match=r"TrainConfig\.init_from_expert"):
@@ -452,6 +539,7 @@ def test_a_stored_config_from_before_a_field_was_added_loads_as_it_ran():
     stored = TrainConfig(lr_schedule="constant").to_dict()
     assert stored["model"]["depot_guard"] is True  # every run records its guard
     del stored["lr_schedule"]  # written before the field existed
+    del stored["baseline"], stored["rollouts_per_instance"], stored["augment"]
     assert TrainConfig.from_dict(stored) == TrainConfig(lr_schedule="constant")
     # The depot guard is a mask on the outputs: a run from before it loads with it on
     # (the default of evaluation), unless its config.json says false.

@@ -14,10 +14,18 @@ from jaxvrp.policy.config import ModelConfig
 STAGES = ("expert", "macopo", "mapg")
 DIVERGENCES = ("kl", "cross_entropy")
 LR_SCHEDULES = ("constant", "linear", "cosine")
+BASELINES = ("critic", "shared", "both")
 PRESETS = ("cpu", "paper")
 # Fields added after run directories were first written, with the value that older runs
 # used without naming it: a stored config that lacks one of them still loads, as it ran.
-ADDED_FIELDS: dict[str, Any] = {"lr_schedule": "constant", "num_devices": 1, "init_from": None}
+ADDED_FIELDS: dict[str, Any] = {
+    "lr_schedule": "constant",
+    "num_devices": 1,
+    "init_from": None,
+    "baseline": "critic",
+    "rollouts_per_instance": 1,
+    "augment": False,
+}
 # depot_guard is the exception: a mask on the outputs, not a parameter, so runs from
 # before it load with it on (the default of evaluation and of further training); a
 # config.json with "depot_guard": false plays one as it was trained.
@@ -70,6 +78,26 @@ class TrainConfig:
       discount: of the reward-to-go (1 = undiscounted, the default).
       normalize_advantages: standardise the advantages over the live decisions of the
         batch before the policy-gradient term.
+      baseline: what the policy gradient's advantage is measured against. "critic" (the
+        paper): A_t = R_t - V(s_t). "shared" (POMO's): each instance is played
+        `rollouts_per_instance` = K times in the batch (the same instance and the same
+        realised speeds, independent actions), and every decision of an episode gets
+        A = G - b, G its return and b the mean of the other K-1 returns of its instance
+        (the same as R_t against the baseline b minus the rewards already collected, so
+        unbiased: b comes from independent episodes). "both": the critic corrected by
+        the instance's other episodes, A_t = R_t - V(s_t) - c with c the mean over the
+        other K-1 of G - V(s_0), the critic's error on this instance. The critic is
+        trained (beta2) whatever the baseline (its value serves lookahead's `depth` and
+        the logs); beta2 = 0 leaves it out of the loss.
+      rollouts_per_instance: K, the episodes played on each instance of a batch (its
+        copies lie next to each other in the batch): `batch_size` / K instances an
+        iteration. 1 (default): every episode its own instance. Must divide each
+        device's share of the batch (`device_batch_size`), so that no instance's copies
+        are split over devices; at least 2 with baseline "shared" or "both".
+      augment: the K copies of an instance are its images under the eight symmetries of
+        the square map (copy j under symmetry j mod 8, `jaxvrp.env.symmetry`; copy 0 is
+        the instance itself): the same distances, windows and speeds, other coordinates
+        to read. False: K identical copies.
       return_scale: the critic predicts R / return_scale (so its error is O(1)); the
         advantages are R - return_scale * V. 1 = the literal loss.
       beta1_init: beta1 at the start (MACOPO).
@@ -107,6 +135,9 @@ class TrainConfig:
     discount: float = 1.0
     normalize_advantages: bool = False
     return_scale: float = 1.0
+    baseline: str = "critic"
+    rollouts_per_instance: int = 1
+    augment: bool = False
     beta1_init: float = 1.0
     beta1_learning_rate: float = 1e-4
     target_divergence: float = 1.0
@@ -148,9 +179,21 @@ class TrainConfig:
         _check(v is None or (is_finite(v) and v > 0), "max_grad_norm", "None or a number > 0", v)
         v = self.discount
         _check(is_finite(v) and 0 < v <= 1, "discount", "in (0, 1]", v)
-        for name in ("normalize_advantages", "init_from_expert"):
+        for name in ("normalize_advantages", "init_from_expert", "augment"):
             v = getattr(self, name)
             _check(isinstance(v, bool), name, "a bool", v)
+        _check(self.baseline in BASELINES, "baseline", f"one of {BASELINES}", self.baseline)
+        v, share = self.rollouts_per_instance, self.batch_size // self.num_devices
+        _check(
+            is_int(v) and v >= 1 and share % v == 0,
+            "rollouts_per_instance",
+            f"an int >= 1 that divides each device's share of the batch (device_batch_size "
+            f"= batch_size / num_devices = {self.batch_size} / {self.num_devices} = {share})",
+            v,
+        )
+        if self.baseline != "critic" and v < 2:
+            _check(False, "rollouts_per_instance", f">= 2 with baseline {self.baseline!r} "
+                   "(the baseline is the mean of an instance's other episodes)", v)  # fmt: skip
         v = self.lr_schedule
         _check(v in LR_SCHEDULES, "lr_schedule", f"one of {LR_SCHEDULES}", v)
         _check(
@@ -182,6 +225,11 @@ class TrainConfig:
     def device_batch_size(self) -> int:
         """Episodes per device and iteration: batch_size / num_devices."""
         return self.batch_size // self.num_devices
+
+    @property
+    def num_instances(self) -> int:
+        """Instances per iteration: batch_size / rollouts_per_instance."""
+        return self.batch_size // self.rollouts_per_instance
 
     @property
     def ks(self) -> tuple[tuple[int, int], tuple[int, int]]:

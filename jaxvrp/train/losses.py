@@ -42,6 +42,34 @@ def advantages(returns: jax.Array, values: jax.Array, valid: jax.Array) -> jax.A
     return jnp.where(valid, returns - jnp.where(valid, values, 0.0), 0.0)
 
 
+def leave_one_out_mean(x: jax.Array, group: int) -> jax.Array:
+    """[B, ...] for each entry, the mean of the other `group` - 1 entries of its group
+    (groups: `group` consecutive entries along the first axis; B a multiple of it)."""
+    g = x.reshape(-1, group, *x.shape[1:])
+    return ((jnp.sum(g, axis=1, keepdims=True) - g) / (group - 1)).reshape(x.shape)
+
+
+def shared_advantages(
+    returns: jax.Array, valid: jax.Array, group: int, values: jax.Array | None = None
+) -> jax.Array:
+    """[B, T] advantages against the other episodes of the same instance (the batch's
+    `group` consecutive episodes of each instance; `returns` [B, T] the reward-to-go).
+
+    Without `values` (POMO's shared baseline): every live decision of episode i gets
+    G_i - b_i, G = R_0 the episode's return and b_i the mean of the other episodes'.
+    With `values` [B, T] (the critic's V(s_t), on the returns' scale): R_t - V(s_t) -
+    c_i, c_i the mean over the other episodes of G_j - V(s_0^j). Either way the baseline
+    of episode i reads only the other episodes (and its own past), never its actions'
+    consequences, so the gradient stays unbiased. 0 at steps that are not live."""
+    start = returns[:, 0]  # the return of each episode (0 when it has no decision)
+    if values is None:
+        adv = (start - leave_one_out_mean(start, group))[:, None]
+    else:
+        values = jnp.where(valid, values, 0.0)
+        adv = returns - values - leave_one_out_mean(start - values[:, 0], group)[:, None]
+    return jnp.where(valid, adv, 0.0)
+
+
 def normalize(x: jax.Array, valid: jax.Array, eps: float = 1e-8) -> jax.Array:
     """`x` standardised over its live entries (mean 0, std 1), 0 elsewhere."""
     mean = masked_mean(x, valid)

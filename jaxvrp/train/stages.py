@@ -20,6 +20,7 @@ features.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -31,6 +32,7 @@ from jax.sharding import Mesh
 from jaxvrp import parallel
 from jaxvrp.env.dynamics import VRPTW
 from jaxvrp.env.rollout import episode_outcomes, rollout
+from jaxvrp.env.symmetry import symmetric_instance
 from jaxvrp.policy.model import ModelPolicy, PolicyModel
 from jaxvrp.train import losses
 from jaxvrp.train.config import TrainConfig
@@ -101,25 +103,45 @@ class Stage:
     # ------------------------------------------------------------------ one iteration
 
     def sample_ks(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """Per-instance k1, k2 [batch_size], each uniform on its range. Consumes `key`."""
+        """Per-instance k1, k2 [num_instances], each uniform on its range. Consumes
+        `key`."""
         (k1_lo, k1_hi), (k2_lo, k2_hi) = self.config.ks
-        b = self.config.batch_size
+        b = self.config.num_instances
         a, c = jax.random.split(key)
         k1 = jax.random.randint(a, (b,), k1_lo, k1_hi + 1, jnp.int32)
         k2 = jax.random.randint(c, (b,), k2_lo, k2_hi + 1, jnp.int32)
         return k1, k2
 
+    def instances(self, k_generate: jax.Array, k_ks: jax.Array):
+        """The batch's instances [B] and their (k1, k2) [B]: `num_instances` fresh ones
+        (from `k_generate`; k from `k_ks`), each repeated `rollouts_per_instance` = K
+        times in a row (with `augment`, copy j under the map's symmetry j mod 8).
+        Consumes both keys."""
+        cfg, env = self.config, self.env
+        mesh = self.mesh() if cfg.num_devices > 1 else None
+        k1, k2 = parallel.constrain_batch(self.sample_ks(k_ks), mesh)
+        keys = parallel.constrain_batch(jax.random.split(k_generate, cfg.num_instances), mesh)
+        instances = jax.vmap(env.generate)(keys)
+        k = cfg.rollouts_per_instance
+        if k > 1:
+            instances, k1, k2 = jax.tree.map(lambda x: jnp.repeat(x, k, 0), (instances, k1, k2))
+        if cfg.augment:
+            index = jnp.tile(jnp.arange(k, dtype=jnp.int32), cfg.num_instances)
+            move = functools.partial(symmetric_instance, grid_size=env.config.grid_size)
+            instances = jax.vmap(move)(instances, index)
+        return parallel.constrain_batch((instances, k1, k2), mesh)
+
     def collect(self, params: Params, key: jax.Array):
         """A batch of fresh episodes played by the sampling policy. Consumes `key`.
         Returns (initial states [B], final states [B], trajectory [B, T]), B =
-        `batch_size`; with `num_devices` > 1 every per-episode array is split over
-        `mesh()` along B (each device plays `config.device_batch_size` of them)."""
+        `batch_size` (`instances`: K consecutive episodes per instance); with
+        `num_devices` > 1 every per-episode array is split over `mesh()` along B (each
+        device plays `config.device_batch_size` of them)."""
         env, stage2 = self.env, self.config.stage != "expert"
-        k_reset, k_ks, k_roll = jax.random.split(key, 3)
+        k_generate, k_ks, k_roll = jax.random.split(key, 3)
         mesh = self.mesh() if self.config.num_devices > 1 else None
-        k1, k2 = parallel.constrain_batch(self.sample_ks(k_ks), mesh)
-        keys = parallel.constrain_batch(jax.random.split(k_reset, self.config.batch_size), mesh)
-        states, timesteps = parallel.constrain_batch(jax.vmap(env.reset)(keys, k1, k2), mesh)
+        instances, k1, k2 = self.instances(k_generate, k_ks)
+        states, timesteps = parallel.constrain_batch(jax.vmap(env.init)(instances, k1, k2), mesh)
         view = "po" if stage2 else "fo"
         policy = ModelPolicy(self.model, params, view=view, record_logits=False)
         final, _, traj = rollout(
@@ -162,7 +184,11 @@ class Stage:
         )  # fmt: skip
         allowed = losses.allowed(logits)
         returns = losses.reward_to_go(traj.reward, valid, cfg.discount)
-        adv = losses.advantages(returns, cfg.return_scale * values, valid)
+        if cfg.baseline == "critic":
+            adv = losses.advantages(returns, cfg.return_scale * values, valid)
+        else:
+            critic = cfg.return_scale * values if cfg.baseline == "both" else None
+            adv = losses.shared_advantages(returns, valid, cfg.rollouts_per_instance, critic)
         if cfg.normalize_advantages:
             adv = losses.normalize(adv, valid)
         log_prob = losses.chosen_log_prob(logits, chosen)
