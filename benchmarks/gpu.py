@@ -1,11 +1,13 @@
 """Every benchmark of the project in one call, for a GPU machine lent for a short time:
 environment, policy, training (all three stages; the default model, or the cpu model
 with `--reduced`), the largest batch that fits, and the k-sweep of one policy with its
-expert (every view, N = 50 and 100, 1,000 instances; no heuristics), one after the
+expert (every view, N = 50 and 100, 1,000 instances; no heuristics) and lookahead over
+the expert against the rolling horizon (N = 50, M = 5 and N = 100, M = 10, S = 16 and 64,
+the 200 fixed instances; the re-planner's rows read from the CPU sweeps), one after the
 other, each in its own process group under its own time limit (one that fails or runs
 out of time is recorded, its processes killed, and the next one runs). Results: each
 benchmark's JSON and table under `--out`, plus `summary.json` and `summary.md` (the
-headline figures, the card, the wall time of each part). The limits add up to 9.5
+headline figures, the card, the wall time of each part). The limits add up to 11.5
 minutes on one GPU; `--reduced` runs the same parts at small sizes (a CPU check of the
 script in a few minutes).
 
@@ -55,6 +57,9 @@ def parts(reduced: bool, out: Path) -> list[tuple[str, list[str], float]]:
                          "--hindsight-time", "0", "--no-baselines", *o], 240),
             ("roofline", [py, f"{HERE}/roofline.py", "--models", "small", "--stages", "macopo",
                           "--batch", "128", "--repeats", "1", *o], 300),
+            ("lookahead", [py, f"{HERE}/lookahead.py", "--settings", "50:5", "--instances", "16",
+                           "--scenarios", "4", "--candidates", "2", "--bases", "expert",
+                           *o], 240),
         ]  # fmt: skip
     return [
         ("env", [py, f"{HERE}/env_throughput.py", "--setups", "2-threads", "--repeats", "5",
@@ -71,6 +76,9 @@ def parts(reduced: bool, out: Path) -> list[tuple[str, list[str], float]]:
                      "--hindsight-time", "0", "--no-baselines", *o], 100),
         ("roofline", [py, f"{HERE}/roofline.py", "--models", "cpu", "default", "--stages",
                       "macopo", "--repeats", "3", *o], 120),
+        ("lookahead", [py, f"{HERE}/lookahead.py", "--settings", "50:5", "100:10",
+                       "--scenarios", "16", "64", "--candidates", "2", "--bases", "expert",
+                       "--lanes", "65536", *o], 120),
     ]  # fmt: skip
 
 
@@ -151,6 +159,14 @@ def headlines(out: Path, fresh: set[str]) -> list[list]:
         rows.append(["roofline", f"{label}: measured ms", r["update_ms"]])
         rows.append(["roofline", f"{label}: ideal ms from FLOPs and bytes", r["ideal_ms"]])
         rows.append(["roofline", f"{label}: rollout share", r["rollout_share"]])
+    look = _load(out, "lookahead") if "lookahead" in fresh else None
+    for r in (look or {}).get("rows", []):
+        if r["kind"] == "lookahead":
+            label = f"N={r['N']} M={r['M']} {r['method']}"
+            rows.append(["lookahead", f"{label}: minus rolling horizon 0.02 s",
+                         r["minus_rolling"][0]])  # fmt: skip
+            rows.append(["lookahead", f"{label}: ms/decision (batch {r['batch']})",
+                         r["ms_per_decision"]])  # fmt: skip
     return rows
 
 
@@ -191,7 +207,7 @@ def main() -> None:
         markdown_table(["part", "figure", "value"], figures),
         "",
         "Each part's own JSON and table (env_throughput, policy_throughput, train_throughput, "
-        "largest_batch, k_sweep) are beside this file.",
+        "largest_batch, k_sweep, roofline, lookahead) are beside this file.",
     ])  # fmt: skip
     (out / "summary.json").write_text(
         json.dumps(
