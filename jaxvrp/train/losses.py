@@ -179,3 +179,24 @@ def beta1_loss(
     beta1 = jnp.exp(log_beta1)
     loss = beta1 * (target - jax.lax.stop_gradient(divergence))
     return loss, {"beta1_loss": loss, "beta1": beta1}
+
+
+def imitation_loss(logits: jax.Array, label: jax.Array, valid: jax.Array) -> tuple[jax.Array, dict]:
+    """-E[log pi(label)] over the live decisions whose label the policy may choose (the
+    cross-entropy toward a one-hot guide: DAgger, `jaxvrp.train.imitation`).
+
+    `logits` [..., T, A], `label` [..., T] the guide's slots. A label outside the
+    policy's allowed slots (`allowed`) has no finite log-probability: it is left out and
+    counted (`outside`). Metrics (means over the live decisions): `imitation_loss`,
+    `accuracy` (the label is the policy's most likely slot), `outside`."""
+    label = label.astype(jnp.int32)
+    inside = jnp.take_along_axis(allowed(logits), label[..., None], axis=-1)[..., 0]
+    used = valid & inside
+    log_prob = jnp.where(used, chosen_log_prob(logits, label), 0.0)
+    loss = -masked_mean(log_prob, used)
+    hit = jnp.argmax(logits, axis=-1) == label
+    return loss, {
+        "imitation_loss": loss,
+        "accuracy": masked_mean(hit.astype(jnp.float32), used),
+        "outside": masked_mean((~inside).astype(jnp.float32), valid),
+    }

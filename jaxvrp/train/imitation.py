@@ -1,0 +1,255 @@
+"""Imitation of a stronger guide: DAgger, and expert iteration over lookahead.
+
+A guide that decides better than the policy but too slowly to deploy (lookahead at
+decision time, `jaxvrp.make_lookahead_policy`, or the rolling horizon,
+`jaxvrp.RollingHorizonPolicy`) labels the states the current policy visits with its own
+choice; the policy is then fitted to those labels by a cross-entropy (the guidance
+MACOPO has, with a one-hot guide), the labelled sets of every round aggregated (DAgger,
+Ross et al. 2011). With lookahead over the policy's own earlier self as the guide this
+is expert iteration, as AlphaZero distils its search; the labels are made in JAX,
+batched, with no solver process.
+
+- `LabellingPolicy(student, teacher, mix)`: a rollout `Policy` that asks both, plays the
+  student's choice (the teacher's with probability `mix`, DAgger's beta) and records the
+  teacher's in `info["label"]`; one `rollout` collects the states and their labels.
+- `collect_labels` plays it on a set of instances and keeps each episode's states
+  (`Labels`, on the host; `merge_labels` aggregates rounds).
+- `fit_labels` fits a policy's parameters to them (`losses.imitation_loss`, Adam, whole
+  episodes per minibatch so each builds its per-episode cache once).
+
+Labels are over nodes (the teacher's node), the student is fitted on the FO view in
+node order (`PolicyModel.apply_batch` on the recorded states): stage 1's policy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from jaxvrp.env.dynamics import VRPTW
+from jaxvrp.env.rollout import episode_outcomes, rollout
+from jaxvrp.env.types import Instance, State, TimeStep
+from jaxvrp.policy.model import PolicyModel
+from jaxvrp.train import losses
+
+Params = Any
+
+
+@dataclasses.dataclass(frozen=True)
+class LabellingPolicy:
+    """Plays `student` (or `teacher`, with probability `mix`) and records the teacher's
+    choice: `info["label"]` [] int32, `info["margin"]` [] float32 (by how much the
+    teacher's choice beat its next best candidate, where the teacher scores them, as
+    lookahead does; +inf otherwise) and `info["played_teacher"]` [] bool. Both are
+    rollout policies; their carries are kept side by side."""
+
+    student: Any
+    teacher: Any
+    mix: float = 0.0
+
+    def __post_init__(self):
+        if not (isinstance(self.mix, int | float) and 0.0 <= self.mix <= 1.0):
+            raise ValueError(f"mix must be a probability in [0, 1]; got {self.mix!r}")
+        for name in ("student", "teacher"):
+            if not callable(getattr(self, name)):
+                raise ValueError(f"{name} must be a rollout policy (a callable)")
+
+    def init_carry(self, states: State) -> Any:
+        def carry_of(policy):
+            return policy.init_carry(states) if hasattr(policy, "init_carry") else None
+
+        return carry_of(self.student), carry_of(self.teacher)
+
+    def __call__(self, key: jax.Array, state: State, timestep: TimeStep, carry: Any):
+        k_student, k_teacher, k_mix = jax.random.split(key, 3)
+        student_carry, teacher_carry = carry
+        node, _, student_carry = self.student(k_student, state, timestep, student_carry)
+        label, teacher_info, teacher_carry = self.teacher(k_teacher, state, timestep, teacher_carry)
+        teach = jax.random.bernoulli(k_mix, self.mix)
+        info = {
+            "label": label.astype(jnp.int32),
+            "margin": _margin(teacher_info),
+            "played_teacher": teach,
+        }
+        return jnp.where(teach, label, node), info, (student_carry, teacher_carry)
+
+
+def _margin(info: dict) -> jax.Array:
+    """[] how much better the teacher's choice scored than its next best candidate (a
+    lookahead's mean returns, `info["returns"]`); +inf for a teacher without scores."""
+    if "returns" not in info or info["returns"].shape[-1] < 2:
+        return jnp.asarray(jnp.inf, jnp.float32)
+    top = jax.lax.top_k(info["returns"], 2)[0]
+    gap = top[0] - top[1]
+    return jnp.where(jnp.isfinite(gap), gap, jnp.inf).astype(jnp.float32)
+
+
+@struct.dataclass
+class Labels:
+    """Labelled episodes, on the host (numpy): `instances` [E], `states` [E, T] (the
+    recorded states, without their instance), `valid` [E, T] (the live decisions),
+    `label` [E, T] int32 (the teacher's node; 0 where not live), `margin` [E, T] (the
+    teacher's margin, `LabellingPolicy`) and `reward` [E] (the total reward of the
+    episode as played)."""
+
+    instances: Instance
+    states: State
+    valid: np.ndarray
+    label: np.ndarray
+    margin: np.ndarray
+    reward: np.ndarray
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.valid.shape[0])
+
+    @property
+    def num_labels(self) -> int:
+        return int(self.valid.sum())
+
+
+def merge_labels(*sets: Labels) -> Labels:
+    """The episodes of every set, in order (DAgger's aggregation). Their number of
+    steps T must agree (the same environment)."""
+    if not sets:
+        raise ValueError("merge_labels needs at least one set")
+    return jax.tree.map(lambda *x: np.concatenate(x, axis=0), *sets)
+
+
+def collect_labels(
+    env: VRPTW,
+    policy: LabellingPolicy,
+    key: jax.Array,
+    instances: Instance,
+    *,
+    chunk: int | None = None,
+    progress: bool = True,
+) -> tuple[Labels, dict[str, float]]:
+    """Plays `policy` on `instances` [E] at the full view (k1 = M-1, k2 = N), `chunk`
+    episodes at a time (default all; one compiled program), and returns the labelled
+    episodes and their timing: `labels`, `seconds` and `labels_per_s` of the runs, the
+    compile apart (`compile_s`). Consumes `key`."""
+    cfg = env.config
+    count = int(instances.due.shape[0])
+    chunk = count if chunk is None else min(chunk, count)
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1; got {chunk}")
+
+    @jax.jit
+    def play(key, instances):
+        b = instances.due.shape[0]
+        k1 = jnp.full((b,), cfg.num_vehicles - 1, jnp.int32)
+        k2 = jnp.full((b,), cfg.num_customers, jnp.int32)
+        states, ts = jax.vmap(env.init)(instances, k1, k2)
+        final, _, traj = rollout(
+            env, policy, key, states, ts, policy.init_carry(states), record_states=True
+        )
+        reward = episode_outcomes(final, traj)["reward"]
+        return traj.state, traj.valid, traj.info["label"], traj.info["margin"], reward
+
+    keys = jax.random.split(key, count)
+    t0 = time.perf_counter()
+    first = np.arange(chunk) % count
+    compiled = play.lower(keys[first], jax.tree.map(lambda x: x[first], instances)).compile()
+    compile_s = time.perf_counter() - t0
+    parts = []
+    for start in range(0, count, chunk):
+        size = min(chunk, count - start)
+        idx = np.arange(start, start + chunk) % count  # the last chunk filled with copies
+        out = jax.device_get(compiled(keys[idx], jax.tree.map(lambda x, i=idx: x[i], instances)))
+        parts.append(jax.tree.map(lambda x, size=size: x[:size], out))
+        if progress:
+            done = sum(int(p[1].sum()) for p in parts)
+            print(f"  labels: {start + size}/{count} episodes, {done} labels", flush=True)
+    seconds = time.perf_counter() - t0 - compile_s
+    states, valid, label, margin, reward = jax.tree.map(lambda *x: np.concatenate(x), *parts)
+    labels = Labels(jax.device_get(instances), states, valid, label, margin, reward)
+    n = labels.num_labels
+    return labels, {
+        "labels": n,
+        "seconds": seconds,
+        "compile_s": compile_s,
+        "labels_per_s": n / max(seconds, 1e-9),
+    }
+
+
+def fit_labels(
+    model: PolicyModel,
+    params: Params,
+    labels: Labels,
+    key: jax.Array,
+    *,
+    epochs: int = 4,
+    batch_episodes: int = 64,
+    learning_rate: float = 1e-4,
+    max_grad_norm: float | None = 1.0,
+    min_margin: float = 0.0,
+    progress: bool = True,
+) -> tuple[Params, list[dict[str, float]]]:
+    """`params` fitted to `labels` by the cross-entropy toward the teacher's nodes
+    (`losses.imitation_loss`) on the FO view: `epochs` passes over the episodes in a
+    fresh random order each (from `key`), `batch_episodes` whole episodes a step, Adam.
+    Only labels whose teacher margin is at least `min_margin` count (a lookahead's
+    near-ties are noise: its scores are means over a few futures). Returns the
+    parameters and one metrics row per epoch (loss, accuracy: the share of the labels
+    that are the student's most likely node)."""
+    for name, value in (("epochs", epochs), ("batch_episodes", batch_episodes)):
+        if not (isinstance(value, int) and value >= 1):
+            raise ValueError(f"{name} must be an int >= 1; got {value!r}")
+    count = labels.num_episodes
+    if count < batch_episodes:
+        raise ValueError(
+            f"batch_episodes ({batch_episodes}) must be at most the number of labelled "
+            f"episodes ({count})"
+        )
+    opt = optax.adam(learning_rate)
+    if max_grad_norm is not None:
+        opt = optax.chain(optax.clip_by_global_norm(max_grad_norm), opt)
+    opt_state = opt.init(params)
+
+    def loss_fn(params, instances, states, valid, used, label):
+        logits, _ = model.apply_batch(params, instances, states, valid)
+        return losses.imitation_loss(logits, label, used)
+
+    @jax.jit
+    def step(params, opt_state, batch):
+        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, *batch)
+        updates, opt_state = opt.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, metrics
+
+    used = labels.valid & (labels.margin >= min_margin)
+    history = []
+    steps = count // batch_episodes
+    for epoch in range(epochs):
+        key, sub = jax.random.split(key)
+        order = np.asarray(jax.random.permutation(sub, count))
+        sums: dict[str, float] = {}
+        weight = 0
+        for s in range(steps):
+            idx = order[s * batch_episodes : (s + 1) * batch_episodes]
+            batch = jax.tree.map(
+                lambda x, idx=idx: jnp.asarray(x[idx]),
+                (labels.instances, labels.states, labels.valid, used, labels.label),
+            )
+            params, opt_state, metrics = step(params, opt_state, batch)
+            n = int(used[idx].sum())
+            for k, v in metrics.items():
+                sums[k] = sums.get(k, 0.0) + float(v) * n
+            weight += n
+        row = {k: v / max(weight, 1) for k, v in sums.items()}
+        row |= {"epoch": epoch + 1, "labels_used": int(used.sum())}
+        history.append(row)
+        if progress:
+            print(
+                f"  fit: epoch {epoch + 1}/{epochs}, loss {row['imitation_loss']:.4f}, "
+                f"accuracy {row['accuracy']:.3f}",
+                flush=True,
+            )
+    return params, history
