@@ -98,8 +98,8 @@ def main(argv=None) -> int:
     p.add_argument("--teacher", default="lookahead:16:2", help="lookahead:S:C or rolling:T")
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--episodes", type=int, default=256, help="labelled episodes per round")
-    p.add_argument("--epochs", type=int, default=4, help="passes over the labels per round")
-    p.add_argument("--batch-episodes", type=int, default=64)
+    p.add_argument("--epochs", type=int, default=8, help="passes over the labels per round")
+    p.add_argument("--batch-episodes", type=int, default=16)
     p.add_argument("--learning-rate", type=float, default=1e-4)
     p.add_argument("--min-margin", type=float, default=0.0,
                    help="fit only labels the teacher preferred by at least this much")  # fmt: skip
@@ -126,6 +126,11 @@ def main(argv=None) -> int:
     rh, base = ref["rolling"][:num], ref["expert"][:num]
     taught = teacher_rewards(n, m, method, ref)
     name = f"n{n}-m{m}-{args.teacher.replace(':', '-')}"
+    options = (("lr", args.learning_rate, 1e-4), ("margin", args.min_margin, 0.0),
+               ("ep", args.episodes, 256), ("epochs", args.epochs, 8))  # fmt: skip
+    for flag, value, default in options:
+        if value != default:
+            name += f"-{flag}{value:g}"
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "distill.json"
     results = json.loads(path.read_text()) if path.exists() else {"runs": {}}
@@ -137,7 +142,12 @@ def main(argv=None) -> int:
     train_cfg = ckpt.read_config(ckpt.run_path(shipped))
     stage = Stage.create(train_cfg)
     params, labels, label_s = loaded.params, None, 0.0
-    for r in range(args.rounds):
+    finished = {x["round"] for x in run["rounds"]} >= set(range(args.rounds))
+    last = args.runs / f"{name}-r{args.rounds - 1}"
+    skip = finished and (last / ckpt.CONFIG_FILE).exists()  # every round done: on to PG
+    if skip:
+        print(f"=== {name}: rounds 0 to {args.rounds - 1} done ({last})", flush=True)
+    for r in range(args.rounds if skip else 0, args.rounds):
         student = ModelPolicy(loaded.model, params, view="fo", greedy=True)
         policy = LabellingPolicy(student, teacher)
         print(f"=== {name}, round {r}: labelling {args.episodes} episodes", flush=True)
@@ -171,67 +181,83 @@ def main(argv=None) -> int:
         }  # fmt: skip
         run["rounds"] = [x for x in run["rounds"] if x["round"] != r] + [row]
         path.write_text(json.dumps(results, indent=1))
-        write_outputs(results, args.out, ref, taught, (n, m))
+        write_outputs(results, args.out, ref, (n, m))
         print(f"    round {r}: {row['labels']} labels ({row['labels_per_s']:.0f}/s), greedy "
               f"{row['mean']:.2f}, - RH {row['minus_rolling'][0]:+.2f} +- "
               f"{row['minus_rolling'][1]:.2f}, - expert {row['minus_expert'][0]:+.2f} +- "
               f"{row['minus_expert'][1]:.2f}", flush=True)  # fmt: skip
     if args.rl_iterations > 0 and args.rounds > 0:
-        start = args.runs / f"{name}-r{args.rounds - 1}"
-        rl_cfg = dataclasses.replace(train_cfg, init_from=str(start), iterations=args.rl_iterations)
-        out = args.runs / f"{name}-rl{args.rl_iterations}"
-        t0 = time.perf_counter()
-        make_train(rl_cfg).run(out, resume=(out / ckpt.CONFIG_FILE).exists())
-        rl = load_for(str(out), cfg)
-        rewards = evaluate(env, rl.model, rl.params, fixed)
-        run["rl"] = {
-            "iterations": args.rl_iterations, "seconds": time.perf_counter() - t0,
-            "mean": float(rewards.mean()), "rewards": rewards.tolist(),
-            "minus_rolling": paired(rewards, rh), "minus_expert": paired(rewards, base),
-            "minus_teacher": None if taught is None else paired(rewards, taught[:num]),
-            "stamp": stamp(),
-        }  # fmt: skip
-        path.write_text(json.dumps(results, indent=1))
-        write_outputs(results, args.out, ref, taught, (n, m))
-        print(f"    + {args.rl_iterations} PG iterations: {rewards.mean():.2f}", flush=True)
+        # PG on top of the last student, and (the control) as long from the expert itself
+        starts = {"rl": last, "rl_control": ckpt.run_path(shipped)}
+        for key, start in starts.items():
+            if run.get(key, {}).get("iterations") == args.rl_iterations:
+                continue
+            rl_cfg = dataclasses.replace(
+                train_cfg, init_from=str(start), iterations=args.rl_iterations
+            )
+            out = args.runs / f"{name}-{key.replace('_', '-')}{args.rl_iterations}"
+            print(f"=== {out.name}: {args.rl_iterations} PG iterations from {start}", flush=True)
+            t0 = time.perf_counter()
+            make_train(rl_cfg).run(out, resume=(out / ckpt.CONFIG_FILE).exists())
+            trained = load_for(str(out), cfg)
+            rewards = evaluate(env, trained.model, trained.params, fixed)
+            run[key] = {
+                "iterations": args.rl_iterations, "from": str(start),
+                "seconds": time.perf_counter() - t0,
+                "mean": float(rewards.mean()), "rewards": rewards.tolist(),
+                "minus_rolling": paired(rewards, rh), "minus_expert": paired(rewards, base),
+                "minus_teacher": None if taught is None else paired(rewards, taught[:num]),
+                "stamp": stamp(),
+            }  # fmt: skip
+            path.write_text(json.dumps(results, indent=1))
+            write_outputs(results, args.out, ref, (n, m))
+            print(f"    {key}: {rewards.mean():.2f}", flush=True)
     return 0
+
+
+def _fit(run: dict) -> str:
+    text = f"lr {run['learning_rate']:g}, {run['epochs']} epochs"
+    return text + (f", margin >= {run['min_margin']:g}" if run.get("min_margin") else "")
 
 
 def _ci(d) -> str:
     return "" if d is None else f"{d[0]:+.2f} +- {d[1]:.2f}"
 
 
-def write_outputs(results: dict, out: Path, ref: dict, taught, setting) -> None:
+def write_outputs(results: dict, out: Path, ref: dict, setting) -> None:
     lines = [
         f"Measured on {results['machine'].get('cpu', '?')} (one process, XLA's threads). "
         "Greedy FO rewards on the fixed instances (seed 12345), paired 95% intervals; "
         "labels/s: the round's labelling without its compile.",
         "",
-        "| setting | teacher | round | labels | labels/s | label min | fit accuracy "
+        "| setting | teacher | fit | round | labels | labels/s | label min | fit accuracy "
         "| reward | - RH 0.02 s | - expert | - teacher |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for run in results["runs"].values():
         n, m = run["setting"]
+        fit = _fit(run)
         for r in sorted(run["rounds"], key=lambda x: x["round"]):
             lines.append(
-                f"| N = {n}, M = {m} | {run['teacher']} | {r['round']} | {r['labels']} | "
+                f"| N = {n}, M = {m} | {run['teacher']} | {fit} | {r['round']} | {r['labels']} | "
                 f"{r['labels_per_s']:.0f} | {r['label_minutes']:.1f} | "
                 f"{r['fit']['accuracy']:.3f} | {r['mean']:.2f} | {_ci(r['minus_rolling'])} | "
                 f"{_ci(r['minus_expert'])} | {_ci(r['minus_teacher'])} |"
             )
-        if "rl" in run:
-            r = run["rl"]
-            lines.append(
-                f"| N = {n}, M = {m} | {run['teacher']} | + {r['iterations']} PG iterations "
-                f"| | | | | {r['mean']:.2f} | {_ci(r['minus_rolling'])} | "
-                f"{_ci(r['minus_expert'])} | {_ci(r['minus_teacher'])} |"
-            )
+        for key, what in (("rl", "last round"), ("rl_control", "the expert (control)")):
+            if key in run:
+                r = run[key]
+                lines.append(
+                    f"| N = {n}, M = {m} | {run['teacher']} | {fit} | {what} + "
+                    f"{r['iterations']} PG iterations | | | | | {r['mean']:.2f} | "
+                    f"{_ci(r['minus_rolling'])} | "
+                    f"{_ci(r['minus_expert'])} | {_ci(r['minus_teacher'])} |"
+                )
     (out / "distill.md").write_text("\n".join(lines) + "\n")
-    plot(results, out, ref, taught, setting)
+    plot(results, out, ref, setting)
 
 
-def plot(results: dict, out: Path, ref: dict, taught, setting) -> None:
+def plot(results: dict, out: Path, ref: dict, setting) -> None:
     """The student's reward per round against label minutes, at `setting` (N, M)."""
     import matplotlib
 
@@ -245,15 +271,18 @@ def plot(results: dict, out: Path, ref: dict, taught, setting) -> None:
         for i, run in enumerate(runs):
             rs = sorted(run["rounds"], key=lambda x: x["round"])
             ax.plot([r["label_minutes"] for r in rs], [r["mean"] for r in rs], "o-",
-                    color=f"C{i}", label=f"student of {run['teacher']}")  # fmt: skip
+                    color=f"C{i}", label=f"student of {run['teacher']} ({_fit(run)})")  # fmt: skip
         for value, what, style in ((ref["rolling"].mean(), "rolling horizon 0.02 s", "--"),
                                    (ref["expert"].mean(), "expert (greedy)", ":")):  # fmt: skip
             ax.axhline(value, color="k", ls=style, lw=1, label=what)
-        if taught is not None:
-            ax.axhline(np.mean(taught), color="C3", ls="-.", lw=1, label="teacher")
+        teachers = {r["teacher"] for r in runs if "lookahead" in r["teacher"]}
+        for j, method in enumerate(sorted(teachers)):
+            values = teacher_rewards(n, m, method, ref)
+            if values is not None:
+                ax.axhline(values.mean(), color=f"C{j + 5}", ls="-.", lw=1, label=method)
         ax.set(xlabel="CPU minutes of labels (compile apart)", ylabel="greedy reward",
                title=f"Imitation, N = {n}, M = {m}")  # fmt: skip
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.18))
         fig.savefig(out / f"curve_N{n}_M{m}.png", dpi=120, bbox_inches="tight")
         plt.close(fig)
 
