@@ -2,12 +2,12 @@
 
 A guide that decides better than the policy but too slowly to deploy (lookahead at
 decision time, `jaxvrp.make_lookahead_policy`, or the rolling horizon,
-`jaxvrp.RollingHorizonPolicy`) labels the states the current policy visits with its own
-choice; the policy is then fitted to those labels by a cross-entropy (the guidance
-MACOPO has, with a one-hot guide), the labelled sets of every round aggregated (DAgger,
-Ross et al. 2011). With lookahead over the policy's own earlier self as the guide this
-is expert iteration, as AlphaZero distils its search; the labels are made in JAX,
-batched, with no solver process.
+`jaxvrp.eval.rolling.RollingHorizonPolicy`) labels the states the current policy visits
+with its own choice; the policy is then fitted to those labels by a cross-entropy (the
+guidance MACOPO has, with a one-hot guide), the labelled sets of every round aggregated
+(DAgger, Ross et al. 2011). With lookahead over the policy's own earlier self as the
+guide this is expert iteration, as AlphaZero distils its search; the labels are made in
+JAX, batched, with no solver process.
 
 - `LabellingPolicy(student, teacher, mix)`: a rollout `Policy` that asks both, plays the
   student's choice (the teacher's with probability `mix`, DAgger's beta) and records the
@@ -186,8 +186,8 @@ def fit_labels(
     labels: Labels,
     key: jax.Array,
     *,
-    epochs: int = 4,
-    batch_episodes: int = 64,
+    epochs: int = 8,
+    batch_episodes: int = 16,
     learning_rate: float = 1e-4,
     max_grad_norm: float | None = 1.0,
     min_margin: float = 0.0,
