@@ -33,16 +33,13 @@ import sys
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine_info, matmul_peak, stamp
+from common import greedy_rewards, machine_info, matmul_peak, paired, stamp
 
 from jaxvrp import VRPTW, EnvConfig, parallel
-from jaxvrp.eval import fixed_instances, load_for, make_evaluator
-from jaxvrp.policy.model import ModelPolicy
+from jaxvrp.eval import fixed_instances, load_for
 from jaxvrp.train import TrainConfig, make_train, read_metrics
 from jaxvrp.train.checkpoint import read_config, run_path
 
@@ -73,23 +70,13 @@ def recipe(stage: str, n: int, m: int, seed: int, arm: str, scale: float) -> Tra
     return dataclasses.replace(base, seed=seed, iterations=iterations, **ARMS[arm])
 
 
-def paired(a, b) -> tuple[float, float]:
-    d = np.asarray(a, float) - np.asarray(b, float)
-    ci = 1.96 * d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("nan")
-    return float(d.mean()), float(ci)
-
-
 def evaluate(run_dir: Path, stage: str, n: int, m: int, num: int) -> np.ndarray:
     """Greedy rewards [num] of the run's final policy on the fixed instances."""
     config = EnvConfig().at_size(n, m)
     loaded = load_for(str(run_dir), config)
-    view = "fo" if stage == "expert" else "po"
-    policy = ModelPolicy(loaded.model, loaded.params, view=view, greedy=True)
-    run = make_evaluator(VRPTW(config), lambda _: policy)
-    k2 = n if stage == "expert" else K2_PO
-    k1s, k2s = jnp.full((num,), m - 1, jnp.int32), jnp.full((num,), k2, jnp.int32)
-    out = jax.jit(run)(None, jax.random.key(0), fixed_instances(config, num, 12345), k1s, k2s)
-    return np.asarray(out["reward"])
+    view, k2 = ("fo", n) if stage == "expert" else ("po", K2_PO)
+    instances = fixed_instances(config, num, 12345)
+    return greedy_rewards(VRPTW(config), loaded.model, loaded.params, instances, view, k2)
 
 
 def curve(run_dir: Path) -> tuple[list[float], list[float]]:

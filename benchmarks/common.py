@@ -171,6 +171,32 @@ def barrier(rendezvous: str | None, name: str, rank: int, world: int, timeout: f
         time.sleep(0.01)
 
 
+def paired(a, b) -> tuple[float, float]:
+    """(mean, 95% half-width) of the paired differences a - b (NaN width for one pair)."""
+    import numpy as np
+
+    d = np.asarray(a, float) - np.asarray(b, float)
+    ci = 1.96 * d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("nan")
+    return float(d.mean()), float(ci)
+
+
+def greedy_rewards(env, model, params, instances, view: str = "fo", k2: int | None = None):
+    """Rewards [I] of the greedy `ModelPolicy` of `params` on `instances` at k1 = M-1 and
+    `k2` (default N, the full view), one jitted evaluator."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxvrp.eval import make_evaluator
+    from jaxvrp.policy.model import ModelPolicy
+
+    cfg, num = env.config, int(instances.due.shape[0])
+    run = make_evaluator(env, lambda p: ModelPolicy(model, p, view=view, greedy=True))
+    k1 = jnp.full((num,), cfg.num_vehicles - 1, jnp.int32)
+    k2s = jnp.full((num,), cfg.num_customers if k2 is None else k2, jnp.int32)
+    return np.asarray(jax.jit(run)(params, jax.random.key(0), instances, k1, k2s)["reward"])
+
+
 def stamp() -> dict:
     """When, from which revision and on what a result was measured: every result file
     carries it (no file renamed by hand to say so)."""

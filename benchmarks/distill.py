@@ -30,15 +30,14 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine_info, matmul_peak, stamp
-from lookahead import EXPERTS, paired, reference
+from common import greedy_rewards, machine_info, matmul_peak, paired, stamp
+from lookahead import EXPERTS, reference
 
 from jaxvrp import VRPTW, EnvConfig, parallel
-from jaxvrp.eval import fixed_instances, load_for, make_evaluator
+from jaxvrp.eval import fixed_instances, load_for
 from jaxvrp.eval.lookahead import LookaheadPolicy, lookahead_label
 from jaxvrp.eval.rolling import RollingHorizonPolicy
 from jaxvrp.policy.model import ModelPolicy
@@ -63,15 +62,6 @@ def teacher_of(text: str, env: VRPTW, expert_policy, workers: int):
         policy = RollingHorizonPolicy(env.config, "fo", t, workers=workers)
         return policy, f"rolling horizon ({t:g} s)", 1
     raise ValueError(f"--teacher must be lookahead:S:C or rolling:T; got {text!r}")
-
-
-def evaluate(env: VRPTW, model, params, instances) -> np.ndarray:
-    """Greedy FO rewards [I] of `params` on `instances`."""
-    cfg, num = env.config, int(instances.due.shape[0])
-    run = make_evaluator(env, lambda p: ModelPolicy(model, p, view="fo", greedy=True))
-    k1 = jnp.full((num,), cfg.num_vehicles - 1, jnp.int32)
-    k2 = jnp.full((num,), cfg.num_customers, jnp.int32)
-    return np.asarray(jax.jit(run)(params, jax.random.key(0), instances, k1, k2)["reward"])
 
 
 def teacher_rewards(n: int, m: int, method: str, ref: dict) -> np.ndarray | None:
@@ -164,7 +154,7 @@ def main(argv=None) -> int:
             learning_rate=args.learning_rate, min_margin=args.min_margin,
         )  # fmt: skip
         fit_s = time.perf_counter() - t0
-        rewards = evaluate(env, loaded.model, params, fixed)
+        rewards = greedy_rewards(env, loaded.model, params, fixed)
         save_student(args.runs / f"{name}-r{r}", train_cfg, stage, params,
                      {"distilled_from": shipped, "teacher": method, "round": r})  # fmt: skip
         row = {
@@ -200,7 +190,7 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             make_train(rl_cfg).run(out, resume=(out / ckpt.CONFIG_FILE).exists())
             trained = load_for(str(out), cfg)
-            rewards = evaluate(env, trained.model, trained.params, fixed)
+            rewards = greedy_rewards(env, trained.model, trained.params, fixed)
             run[key] = {
                 "iterations": args.rl_iterations, "from": str(start),
                 "seconds": time.perf_counter() - t0,

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine_info, matmul_peak, stamp
+from common import machine_info, matmul_peak, paired, stamp
 
 from jaxvrp import VRPTW, EnvConfig, make_earliest_due_feasible
 from jaxvrp.eval import fixed_instances, load_for, make_evaluator
@@ -49,11 +49,6 @@ EXPERTS = {
     (50, 10): ("cpu-expert", "fo-n50-m10"),
 }
 REFERENCE = {5: ROOT / "results/scale/rolling-m5", 10: ROOT / "results/scale/rolling-m10"}
-
-
-def paired(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
-    d = np.asarray(a, float) - np.asarray(b, float)
-    return float(d.mean()), float(1.96 * d.std(ddof=1) / np.sqrt(len(d)))
 
 
 def reference(n: int, m: int, expert_label: str) -> dict:
