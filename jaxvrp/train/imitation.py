@@ -19,6 +19,12 @@ JAX, batched, with no solver process.
 
 Labels are over nodes (the teacher's node), the student is fitted on the FO view in
 node order (`PolicyModel.apply_batch` on the recorded states): stage 1's policy.
+
+The teacher is handed the whole state, true unknowns included. Lookahead reads none of
+them (it plays on resampled futures) and the rolling horizon plans at the mean speed on
+the revealed customers, so their labels are what a dispatcher could know; a teacher
+that reads the realised speeds or hidden customers (the hindsight plan) gives hindsight
+labels, and a student of it must be reported as trained on them.
 """
 
 from __future__ import annotations
