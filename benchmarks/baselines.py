@@ -15,9 +15,10 @@ Every run trains into `--runs` (kill-safe: a rerun resumes the runs not finished
 skips those done), then its final policy is evaluated greedily on the 200 fixed
 instances of the rolling-horizon sweeps (seed 12345; FO for the expert, k2 = 20 for
 MACOPO); results after every run in `--out`: baselines.json, baselines.md (each arm
-against the critic, paired per seed and pooled; the expert also against the rolling
-horizon at 0.02 s) and curves_{stage}_N{N}_M{M}.png (the training batch's reward against
-wall minutes, every seed).
+against the critic, paired per seed and pooled; and against the rolling horizon at
+0.02 s at the run's view: full for the expert, k2 = 20 for MACOPO) and
+curves_{stage}_N{N}_M{M}.png (the training batch's reward against wall minutes, every
+seed).
 
     python benchmarks/baselines.py --settings 50:5 --stages expert --seeds 0 \\
         --arms critic shared-k8     # one pair, about 80 minutes on the 2-core host
@@ -166,9 +167,9 @@ def write_outputs(results: dict, out: Path) -> None:
             d = paired(np.concatenate([a for a, _ in pairs]), np.concatenate([b for _, b in pairs]))
             vs = f"{d[0]:+.2f} +- {d[1]:.2f}"
         rh = ""
-        if stage == "expert" and m in ROLLING:
+        if m in ROLLING:  # the re-planner at the run's own view: full, or k2 = 20
             data = np.load(ROLLING[m] / "rewards.npz")
-            ref = data[f"N={n}, M={m}|rolling_horizon|{m - 1}|{n}"]
+            ref = data[f"N={n}, M={m}|rolling_horizon|{m - 1}|{n if stage == 'expert' else K2_PO}"]
             d = paired(rewards, np.tile(ref[: len(rs[0]["rewards"])], len(rs)))
             rh = f"{d[0]:+.2f} +- {d[1]:.2f}"
         minutes = np.mean([r["train_minutes"] for r in rs])
