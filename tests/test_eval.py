@@ -186,33 +186,49 @@ def test_rows_hold_counts_that_add_up_and_the_ratio_to_the_expert(small_sweep):
 # ------------------------------------------------------------------ hindsight
 
 
-def test_route_replay_scores_a_hand_made_plan(tiny_instance):
-    """Vehicle 0: [3, 2, 1]; vehicle 1: [4] on the tiny instance (speed 1, depot (0, 0)).
+def test_route_replay_scores_hand_made_plans_of_one_trip_and_of_two(tiny_instance):
+    """On the tiny instance (speed 1, depot (0, 0)), one batch of two plans.
 
-    t=0 v0 -> 3 (10 km, due 20): served, free at 14. t=0 v1 at the depot, its customer 4
-    still hidden (reveal 30): waits until 30. t=14: 2 (due 8) has expired, so v0 skips it
-    for 1 (5 km, ready 10, due 50): served at 19, free at 24. t=24 v0, route done: back
-    to the depot (5 km), then waits for the reveal at 30 and finishes. t=30 v1 -> 4:
-    served; nothing is left. Reward 3 - 1 (the expiry) = 2.
+    One trip a vehicle, v0: [3, 2, 1]; v1: [4]. t=0 v0 -> 3 (10 km, due 20): served,
+    free at 14. t=0 v1 at the depot, its customer 4 still hidden (reveal 30): waits
+    until 30. t=14: 2 (due 8) has expired, so v0 skips it for 1 (5 km, ready 10, due
+    50): served at 19, free at 24. t=24 v0, route done: back to the depot (5 km), then
+    waits for the reveal at 30 and finishes. t=30 v1 -> 4: served; nothing is left.
+    Reward 3 - 1 (the expiry) = 2.
+
+    Trips, v0: [1 | 4] (a 0 between them); v1: [3]. t=0 v0 -> 1 (5 km, ready 10):
+    served at 10, free at 15; t=0 v1 -> 3: served at 10, free at 14. t=14 v1, route
+    done: back to the depot (10 km). t=15 v0: back to the depot between its trips
+    (5 km). t=20 v0 at the depot: 4 is hidden until 30, wait. t=24 v1 waits too. t=30
+    v0 (the lower index of the tie) -> 4: served; nothing is left. Reward 2. (One trip
+    [1, 4] would have kept v0 at the depot until 30.)
     """
-    routes = routes_array([[3, 2, 1], [4]], TINY_CONFIG.num_customers)
-    batch = jax.tree.map(lambda x: x[None], tiny_instance)
-    out = replay(TINY_CONFIG, batch, routes[None])
-    assert out["reward"][0] == 2.0
-    assert (out["served"][0], out["late"][0], out["expired"][0]) == (3, 0, 1)
-    assert out["invalid"][0] == 0
+    one = routes_array([[3, 2, 1], [4]], TINY_CONFIG.num_customers)
+    assert one.shape == (2, TINY_CONFIG.num_customers + 1)
+    two = routes_array([[1, 0, 4], [3]], TINY_CONFIG.num_customers, trips=True)
+    assert two.shape == (2, 2 * TINY_CONFIG.num_customers)
+    routes = np.stack([np.pad(one, ((0, 0), (0, two.shape[1] - one.shape[1]))), two])
+    batch = jax.tree.map(lambda x: jnp.stack([x, x]), tiny_instance)
+    out = replay(TINY_CONFIG, batch, routes)
+    np.testing.assert_array_equal(out["reward"], [2.0, 2.0])
+    for name, want in (("served", 3), ("late", 0), ("expired", 1), ("invalid", 0)):
+        np.testing.assert_array_equal(out[name], [want, want])
     env = VRPTW(TINY_CONFIG)
-    policy = RoutePolicy(jnp.asarray(routes[None]))
-    state, timestep = env.init(tiny_instance, 1, 4)
-    states, timesteps = jax.tree.map(lambda x: x[None], (state, timestep))
+    policy = RoutePolicy(jnp.asarray(routes))
+    states, timesteps = jax.vmap(lambda i: env.init(i, 1, 4))(batch)
     final, _, traj = rollout(
         env, policy, jax.random.key(0), states, timesteps, policy.init_carry(states)
     )
-    assert final.status[0].tolist() == [SERVED, EXPIRED, SERVED, SERVED]
-    live = traj.valid[0]
-    assert traj.action[0][live].tolist() == [3, 0, 1, 0, 0, 0, 4]
-    assert traj.vehicle[0][live].tolist() == [0, 1, 0, 0, 0, 0, 1]
-    np.testing.assert_allclose(traj.time[0][live], [0, 0, 14, 24, 29, 30, 30])
+    want = {
+        "one trip": ([3, 0, 1, 0, 0, 0, 4], [0, 1, 0, 0, 0, 0, 1], [0, 0, 14, 24, 29, 30, 30]),
+        "two trips": ([1, 3, 0, 0, 0, 0, 4], [0, 1, 1, 0, 0, 1, 0], [0, 0, 14, 15, 20, 24, 30]),
+    }
+    for b, (action, vehicle, clock) in enumerate(want.values()):
+        assert final.status[b].tolist() == [SERVED, EXPIRED, SERVED, SERVED]
+        live = traj.valid[b]
+        assert traj.action[b][live].tolist() == action
+        assert traj.vehicle[b][live].tolist() == vehicle
+        np.testing.assert_allclose(traj.time[b][live], clock)
 
 
 def test_pyvrp_plans_keep_every_window_in_the_environment(tmp_path):

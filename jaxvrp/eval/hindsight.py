@@ -13,18 +13,32 @@ The model, per instance (all of PyVRP's data are integers: times in 1/100 minute
   time instead of leaving it to expire gains both), scaled by 10^6 so that one more
   client always outweighs the distance term, which only breaks ties;
 - one vehicle type and one routing profile per vehicle m: the travel time from node i to
-  customer n is dist(i, n) / speed[m, n], rounded up; returns to the depot cost nothing
-  (vehicles need not return);
+  customer n is dist(i, n) / speed[m, n], rounded up; the last return to the depot costs
+  nothing (vehicles need not return);
 - windows [ready, due] on the start of service (earliest rounded up, latest down),
   service times rounded up, reveal times as release times (rounded up).
 Rounding only ever makes the plan later than the environment's clock, and waiting is
 free, so a replayed route keeps every window it keeps in PyVRP.
 
+Static instances (`dynamic_ratio` 0): one trip a vehicle. With dynamic requests
+(`dynamic_ratio` > 0) a vehicle's route is a sequence of trips from the depot (PyVRP's
+reload depots; a load of one a customer under a bound of N, which never binds, lets its
+search place the returns): a trip starts once all its customers are revealed (PyVRP
+applies release times per trip), a return between trips takes its travel time, and a
+virtual second depot at no distance from anywhere ends each route, so the last return
+stays free. One trip a vehicle would hold the whole route at the depot until its last
+customer is revealed (benchmarks/RESULTS.md, "Dynamic requests", measures the
+difference). The environment allows more than either model: a vehicle already out may
+take a customer revealed since it left, so on dynamic instances the plan is a feasible
+clairvoyant plan of a restricted kind, and needs a longer time limit than a static one
+to stand above the policies
+(benchmarks/dynamic.py gives it 4 s at N = 50, 8 s at N = 100).
+
 The replay (`RoutePolicy`) sends each vehicle, whenever it acts, to the next customer of
-its route; a vehicle at the depot waits there while a customer of its remaining route is
-still hidden (PyVRP's release times make a route start after all its reveals); a vehicle
-whose route is done goes back to the depot and finishes; a route customer that is
-no longer pending (impossible on a feasible plan) is skipped for the next one.
+its route; at a 0 between trips it goes back to the depot; at the depot it waits while a
+customer of its current trip is still hidden (the release times); a vehicle whose route
+is done goes back to the depot and finishes; a route customer that is no longer pending
+(impossible on a feasible plan) is skipped for the next one.
 """
 
 from __future__ import annotations
@@ -68,12 +82,23 @@ def _pyvrp():
 
 
 def solve_routes(
-    instance: dict[str, np.ndarray], config: EnvConfig, time_limit: float, seed: int = 0
+    instance: dict[str, np.ndarray],
+    config: EnvConfig,
+    time_limit: float,
+    seed: int = 0,
+    trip_size: int | None = None,
 ) -> tuple[list[list[int]], bool]:
     """PyVRP's routes for ONE instance (NumPy arrays of the `Instance` fields): for each
-    vehicle m the customer nodes (1..N) it visits, in order; and whether PyVRP's best
-    solution is feasible (no time warp; an infeasible one is still replayed, and its
-    late visits then show in the environment's score)."""
+    vehicle m the customer nodes (1..N) it visits, in order, a 0 between two trips (a
+    return to the depot); and whether PyVRP's best solution is feasible (no time warp;
+    an infeasible one is still replayed, and its late visits then show in the
+    environment's score).
+
+    `trip_size` None: one trip a vehicle (returns to the depot are free). An int: trips
+    of at most `trip_size` customers, each starting at the depot once its customers are
+    revealed (PyVRP's release times hold per trip), returns between trips at their
+    travel time and the last one free (a second, virtual depot at no distance from
+    anywhere ends every route)."""
     pyvrp = _pyvrp()
     # A padded instance (jaxvrp.env.padding) is solved on its own customers and vehicles.
     n, m_count = config.num_customers, config.num_vehicles
@@ -89,13 +114,19 @@ def solve_routes(
     xy = np.concatenate([instance["depot_xy"][None], instance["customer_xy"]], 0).astype(float)
     dist = np.sqrt(((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1))  # [N+1, N+1]
     speed = np.asarray(instance["speed"], float)  # [M, N+1]
+    trips = trip_size is not None
+    if trips:  # node order: depot, end depot, customers
+        order = np.concatenate([[0, 0], np.arange(1, n + 1)])
+        xy, dist, speed = xy[order], dist[np.ix_(order, order)], speed[:, order]
+    first = 2 if trips else 1  # the location of customer 1
     # The problem as matrices (one routing profile per vehicle): the same data PyVRP's
     # modelling interface builds edge by edge, without M N^2 Python calls.
     locations = [pyvrp.Location(x=float(x), y=float(y)) for x, y in xy]
     prize = round((config.price + config.penalty) * PRIZE_SCALE)
     clients = [
         pyvrp.Client(
-            location=j + 1,
+            location=j + first,
+            delivery=[1] if trips else [],
             service_duration=math.ceil(float(instance["service"][j]) * SCALE),
             tw_early=math.ceil(float(instance["ready"][j]) * SCALE),
             tw_late=math.floor(float(instance["due"][j]) * SCALE),
@@ -105,32 +136,51 @@ def solve_routes(
         )
         for j in range(n)
     ]
-    vehicle_types = [
-        pyvrp.VehicleType(num_available=1, profile=v, unit_distance_cost=1) for v in range(m_count)
-    ]
+    if trips:
+        depots = [pyvrp.Depot(location=0), pyvrp.Depot(location=1)]
+        trip = {"capacity": [trip_size], "start_depot": 0, "end_depot": 1, "reload_depots": [0]}
+        vehicle_types = [
+            pyvrp.VehicleType(num_available=1, profile=v, unit_distance_cost=1, **trip)
+            for v in range(m_count)
+        ]
+    else:
+        depots = [pyvrp.Depot(location=0)]
+        vehicle_types = [
+            pyvrp.VehicleType(num_available=1, profile=v, unit_distance_cost=1)
+            for v in range(m_count)
+        ]
+    end = 1 if trips else 0  # the depot that ends a route: reached at no cost
     distance = np.ceil(dist * SCALE).astype(np.int64)
-    distance[:, 0] = 0  # returns to the depot are free
+    distance[:, end] = 0
     durations = []
     for vehicle in range(m_count):
         travel = np.ceil(dist * SCALE / speed[vehicle][None, :]).astype(np.int64)
-        travel[:, 0] = 0
+        travel[:, end] = 0
         durations.append(travel)
     data = pyvrp.ProblemData(
-        locations, clients, [pyvrp.Depot(location=0)], vehicle_types,
-        [distance] * m_count, durations,
-    )  # fmt: skip
+        locations, clients, depots, vehicle_types, [distance] * m_count, durations
+    )
     result = pyvrp.solve(
         data, pyvrp.stop.MaxRuntime(time_limit), seed=seed, collect_stats=False, display=False
     )
     routes: list[list[int]] = [[] for _ in range(m_buf)]
     for route in result.best.routes():
-        routes[route.vehicle_type()] = [int(a.idx) + 1 for a in route.schedule() if a.is_client()]
+        nodes, trip = [], 0
+        for a in route.schedule():
+            if a.is_client():
+                if a.trip != trip and nodes:
+                    nodes.append(0)
+                trip = a.trip
+                nodes.append(int(a.idx) + 1)  # a client activity: its client index
+        routes[route.vehicle_type()] = nodes
     return routes, bool(result.best.is_feasible())
 
 
-def routes_array(routes: list[list[int]], num_customers: int) -> np.ndarray:
-    """[M, N+1] int32: each vehicle's route padded with 0 (at least one 0 at the end)."""
-    out = np.zeros((len(routes), num_customers + 1), np.int32)
+def routes_array(routes: list[list[int]], num_customers: int, trips: bool = False) -> np.ndarray:
+    """[M, N+1] int32 (`trips`: [M, 2N], room for a 0 between any two customers): each
+    vehicle's route padded with 0 (at least one 0 at the end)."""
+    width = 2 * num_customers if trips else num_customers + 1
+    out = np.zeros((len(routes), width), np.int32)
     for m, route in enumerate(routes):
         out[m, : len(route)] = route
     return out
@@ -138,12 +188,21 @@ def routes_array(routes: list[list[int]], num_customers: int) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class RoutePolicy:
-    """A rollout policy that follows fixed `routes` [B, M, N+1] (one plan per episode of
-    the batch). Carry: (an episode's routes [M, N+1], the position of each vehicle in
-    its route [M]), from `init_carry(states)`. Reads the full state (the plan is made in
-    hindsight)."""
+    """A rollout policy that follows fixed `routes` [B, M, L] (one plan per episode of
+    the batch; a route: customer nodes in order, a 0 between two trips, 0s after its
+    end). Carry: (an episode's routes [M, L], the position of each vehicle in its route
+    [M]), from `init_carry(states)`. Reads the full state (the plan is made in
+    hindsight).
 
-    routes: jax.Array  # [B, M, N+1] int32, each route padded with 0
+    When vehicle v acts, it takes the first entry of its route from its position on
+    that is a customer still PENDING or HIDDEN (others, impossible on a feasible plan,
+    are skipped), or, away from the depot, a 0 before such a customer (it goes back to
+    the depot). At the depot it waits (action 0) while a customer of its current trip
+    (up to the next 0) is still hidden; away from it, a hidden next customer sends it
+    back to the depot. A vehicle whose route is done goes back to the depot and
+    finishes."""
+
+    routes: jax.Array  # [B, M, L] int32
 
     def init_carry(self, states):
         del states
@@ -153,19 +212,25 @@ class RoutePolicy:
         del key, timestep
         routes, position = carry
         v = state.vehicle
-        route = routes[v]  # [N+1], padded with 0 (its last entry is always 0)
+        route = routes[v]  # [L]
+        length = route.shape[0]
         status = jnp.concatenate([jnp.full((1,), SERVED, jnp.int32), state.status])  # node order
-        # A route customer that is no longer pending or hidden (it cannot happen on a
-        # feasible plan) is skipped: the vehicle takes the next one in the same decision.
-        ahead = (jnp.arange(route.shape[0]) >= position[v]) & (route > 0)
-        alive = ahead & ((status[route] == PENDING) | (status[route] == HIDDEN))
-        pos = jnp.where(jnp.any(alive), jnp.argmax(alive), route.shape[0] - 1)
-        nxt = route[pos]
         at_depot = state.vehicle_node[v] == 0
-        wait = at_depot & jnp.any(alive & (status[route] == HIDDEN))
+        index = jnp.arange(length)
+        ahead = index >= position[v]
+        live = (route > 0) & ((status[route] == PENDING) | (status[route] == HIDDEN))
+        live_after = jnp.cumsum(live[::-1])[::-1] - live > 0  # a live customer after i
+        marker = (route == 0) & live_after & ~at_depot  # a return between trips
+        act = ahead & (live | marker)
+        pos = jnp.where(jnp.any(act), jnp.argmax(act), length - 1)
+        nxt = route[pos]
+        # The trip of `pos`: its entries up to the next 0.
+        trip = (index >= pos) & (jnp.cumsum(route == 0) == jnp.cumsum(route == 0)[pos])
+        wait = at_depot & jnp.any(trip & live & (status[route] == HIDDEN))
         go = (nxt > 0) & (status[nxt] == PENDING) & ~wait
         node = jnp.where(go, nxt, 0)
-        position = position.at[v].set(jnp.where(go, pos + 1, pos).astype(jnp.int32))
+        step = go | ((nxt == 0) & jnp.any(act))  # past a customer taken or a return made
+        position = position.at[v].set(jnp.where(step, pos + 1, pos).astype(jnp.int32))
         return node, {}, (routes, position)
 
 
@@ -184,11 +249,22 @@ def replay(config: EnvConfig, instances: Instance, routes: np.ndarray) -> dict[s
     }
 
 
+def uses_trips(config: EnvConfig) -> bool:
+    """Whether the hindsight plans of `config`'s instances are made of trips: where
+    requests are revealed during the day (`dynamic_ratio` > 0)."""
+    return config.dynamic_ratio > 0
+
+
 def _solve_one(args):
     instance, config, time_limit, seed = args
     t0 = time.perf_counter()
-    routes, feasible = solve_routes(instance, config, time_limit, seed)
-    return routes_array(routes, config.num_customers), time.perf_counter() - t0, feasible
+    trips = uses_trips(config)
+    # Any bound at or above N lets PyVRP's search place returns between trips; none binds.
+    routes, feasible = solve_routes(
+        instance, config, time_limit, seed, trip_size=config.num_customers if trips else None
+    )
+    out = routes_array(routes, config.num_customers, trips)
+    return out, time.perf_counter() - t0, feasible
 
 
 def hindsight_reference(
@@ -295,6 +371,8 @@ def _cache_key(instances: Instance, config: EnvConfig, time_limit: float, seed: 
         "scale": SCALE,
         "prize_scale": PRIZE_SCALE,
     }
+    if uses_trips(config):  # plans of one trip a vehicle, made before, are not reused
+        settings["plan"] = "trips"
     return fingerprint(instances, settings)
 
 
