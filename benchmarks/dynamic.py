@@ -24,9 +24,10 @@ rolling horizon at the same view, paired per instance with 95% intervals.
     python benchmarks/dynamic.py                       # both settings, about 3 hours
     python benchmarks/dynamic.py --settings 50:5 --reuse-sweep   # the hindsight alone
 
-`--reuse-sweep` trains nothing and keeps a setting's stored sweep (its policies'
-per-instance rewards in rewards.npz): only the hindsight plan is solved (again); a
-hindsight row the stored sweep holds (an older model) is left out of the summary.
+`--no-lookahead` leaves lookahead out of the sweep (most of its time). `--reuse-sweep`
+trains nothing and keeps a setting's stored sweep (its policies' per-instance rewards
+in rewards.npz): only the hindsight plan is solved (again); a hindsight row the stored
+sweep holds (an older model) is left out of the summary.
 """
 
 from __future__ import annotations
@@ -187,6 +188,7 @@ def main(argv=None) -> int:
     p.add_argument("--instances", type=int, default=200)
     p.add_argument("--runs", type=Path, default=Path("runs/dynamic"))
     p.add_argument("--out", type=Path, default=ROOT / "results/dynamic")
+    p.add_argument("--no-lookahead", action="store_true", help="the sweep without lookahead")
     p.add_argument(
         "--reuse-sweep", action="store_true",
         help="keep each setting's stored sweep; solve only the hindsight plan",
@@ -222,7 +224,8 @@ def main(argv=None) -> int:
                 "--sizes", str(n), "--vehicles", str(m), "--instances", str(args.instances),
                 "--views", f"{m - 1}:{n}", f"{m - 1}:{K2_PO}",
                 "--rolling-horizon", str(ROLLING_S), "--rolling-k2", str(K2_PO),
-                "--workers", "2", "--lookahead", LOOKAHEAD[(n, m)], "--out", str(folder),
+                "--workers", "2", "--out", str(folder),
+                *([] if args.no_lookahead else ["--lookahead", LOOKAHEAD[(n, m)]]),
             ])  # fmt: skip
             setting = {"sweep_s": time.perf_counter() - t0, "stamp": stamp()}
         t0 = time.perf_counter()
