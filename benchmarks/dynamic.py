@@ -21,6 +21,7 @@ plots); after each setting, `--out`/dynamic.json and dynamic.md: every method mi
 rolling horizon at the same view, paired per instance with 95% intervals.
 
     python benchmarks/dynamic.py --settings 50:5       # about 1 hour on the 2-core host
+    python benchmarks/dynamic.py --settings 100:10     # about 1 h 45 min
     python benchmarks/dynamic.py                       # both settings, about 3 hours
     python benchmarks/dynamic.py --settings 50:5 --reuse-sweep   # the hindsight alone
 
