@@ -136,19 +136,14 @@ def solve_routes(
         )
         for j in range(n)
     ]
+    depots, trip = [pyvrp.Depot(location=0)], {}
     if trips:
-        depots = [pyvrp.Depot(location=0), pyvrp.Depot(location=1)]
+        depots.append(pyvrp.Depot(location=1))
         trip = {"capacity": [trip_size], "start_depot": 0, "end_depot": 1, "reload_depots": [0]}
-        vehicle_types = [
-            pyvrp.VehicleType(num_available=1, profile=v, unit_distance_cost=1, **trip)
-            for v in range(m_count)
-        ]
-    else:
-        depots = [pyvrp.Depot(location=0)]
-        vehicle_types = [
-            pyvrp.VehicleType(num_available=1, profile=v, unit_distance_cost=1)
-            for v in range(m_count)
-        ]
+    vehicle_types = [
+        pyvrp.VehicleType(num_available=1, profile=v, unit_distance_cost=1, **trip)
+        for v in range(m_count)
+    ]
     end = 1 if trips else 0  # the depot that ends a route: reached at no cost
     distance = np.ceil(dist * SCALE).astype(np.int64)
     distance[:, end] = 0
