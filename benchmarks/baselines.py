@@ -125,6 +125,8 @@ def main(argv=None) -> int:
                     total_s = time.perf_counter() - t0
                     rewards = evaluate(out, stage, n, m, args.instances)
                     minutes, batch_reward = curve(out)
+                    if path.exists():  # another invocation may have added runs meanwhile
+                        results["runs"] = json.loads(path.read_text())["runs"]
                     results["runs"].append({
                         "name": name, "stage": stage, "N": n, "M": m, "arm": arm, "seed": seed,
                         "scale": args.scale, "iterations": config.iterations,

@@ -18,6 +18,14 @@ curve_N{N}_M{M}.png (the student's reward against the CPU minutes spent on label
     python benchmarks/distill.py --setting 50:5 --teacher lookahead:16:2 --rounds 3
     python benchmarks/distill.py --setting 50:5 --teacher rolling:0.02 --rounds 1 \\
         --episodes 64                                  # labels per second of the re-planner
+    python benchmarks/distill.py --setting 50:5 --view po --k2 20 --teacher rolling:0.02
+
+`--view po`: a PO student at (M-1, `--k2`), fitted on the acting vehicle's recorded
+observations (`collect_labels(view="po")`), labelled by the rolling horizon restricted to
+that view (`RollingHorizonPolicy(view="po")`: it plans on what the vehicle sees, so a
+label is always a slot of the student's view); it starts from `--student` (default the
+setting's expert, read on the PO view, as `init_from_expert` starts a PO actor) and is
+paired against the rolling horizon at the same view.
 """
 
 from __future__ import annotations
@@ -34,7 +42,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import greedy_rewards, machine_info, matmul_peak, paired, stamp
-from lookahead import EXPERTS, reference
+from lookahead import EXPERTS, REFERENCE, reference
 
 from jaxvrp import VRPTW, EnvConfig, parallel
 from jaxvrp.eval import fixed_instances, load_for
@@ -50,29 +58,40 @@ LOOKAHEAD_JSON = ROOT / "results/lookahead/lookahead.json"
 LANES = 4096  # continuations at a time, as the lookahead benchmark
 
 
-def teacher_of(text: str, env: VRPTW, expert_policy, workers: int):
-    """(policy, label, lanes per episode) of `lookahead:S:C` or `rolling:T`."""
+def teacher_of(text: str, env: VRPTW, expert_policy, workers: int, view: str, k2: int):
+    """(policy, label, lanes per episode) of `lookahead:S:C` or `rolling:T` for a
+    student of `view` (a PO student's re-planner sees the acting vehicle's view only)."""
     kind, *rest = text.split(":")
     if kind == "lookahead" and len(rest) == 2:
+        if view == "po":
+            raise ValueError("--view po takes a teacher of the same view: rolling:T")
         s, c = int(rest[0]), None if rest[1] == "all" else int(rest[1])
         width = env.config.num_customers + 1 if c is None else c
         return LookaheadPolicy(env, expert_policy, s, c), lookahead_label(s, c), s * width
     if kind == "rolling" and len(rest) == 1:
         t = float(rest[0])
-        policy = RollingHorizonPolicy(env.config, "fo", t, workers=workers)
-        return policy, f"rolling horizon ({t:g} s)", 1
+        policy = RollingHorizonPolicy(env.config, view, t, workers=workers)
+        at = "" if view == "fo" else f", k2 = {k2}"
+        return policy, f"rolling horizon ({t:g} s{at})", 1
     raise ValueError(f"--teacher must be lookahead:S:C or rolling:T; got {text!r}")
 
 
 def teacher_rewards(n: int, m: int, method: str, ref: dict) -> np.ndarray | None:
     """The teacher's rewards on the fixed instances, where a benchmark measured them."""
-    if method.startswith("rolling horizon (0.02 s)"):
-        return ref["rolling"]
+    if method.startswith("rolling horizon (0.02 s"):
+        k2 = int(method.split("k2 = ")[1].rstrip(")")) if "k2 = " in method else n
+        return rolling_at(n, m, k2)
     if not LOOKAHEAD_JSON.exists():
         return None
     rows = json.loads(LOOKAHEAD_JSON.read_text())["rows"]
     hit = [r for r in rows if (r["N"], r["M"], r["method"]) == (n, m, method)]
     return np.asarray(hit[0]["rewards"]) if hit else None
+
+
+def rolling_at(n: int, m: int, k2: int) -> np.ndarray:
+    """The rolling horizon's (0.02 s) rewards on the fixed instances at (M-1, k2)."""
+    data = np.load(REFERENCE[m] / "rewards.npz")
+    return data[f"N={n}, M={m}|rolling_horizon|{m - 1}|{k2}"]
 
 
 def save_student(out: Path, config, stage: Stage, params, info: dict) -> None:
@@ -86,6 +105,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--setting", default="50:5", choices=[f"{n}:{m}" for n, m in EXPERTS])
     p.add_argument("--teacher", default="lookahead:16:2", help="lookahead:S:C or rolling:T")
+    p.add_argument("--view", default="fo", choices=["fo", "po"],
+                   help="the student's view: fo, or po at (M-1, --k2)")  # fmt: skip
+    p.add_argument("--k2", type=int, default=20, help="the PO student's k2 (--view po)")
+    p.add_argument("--student", help="the run to start from (default: the setting's expert)")
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--episodes", type=int, default=256, help="labelled episodes per round")
     p.add_argument("--epochs", type=int, default=8, help="passes over the labels per round")
@@ -99,23 +122,40 @@ def main(argv=None) -> int:
     p.add_argument("--runs", type=Path, default=Path("runs/distill"))
     p.add_argument("--out", type=Path, default=ROOT / "results/distill")
     args = p.parse_args(argv)
-    parallel.split_cpu_devices(2)  # the expert's recipe (PG on top) runs on two
     n, m = (int(x) for x in args.setting.split(":"))
+    po = args.view == "po"
+    if po and not 1 <= args.k2 <= n:
+        p.error(f"--k2 must be in [1, {n}] (the setting's customers); got {args.k2}")
+    if po and args.rl_iterations:
+        p.error("--rl-iterations trains by the expert's (FO) recipe: --view fo only")
+    parallel.split_cpu_devices(2)  # the expert's recipe (PG on top) runs on two
     shipped, label = EXPERTS[(n, m)]
     cfg = EnvConfig().at_size(n, m)
     env = VRPTW(cfg)
-    loaded = load_for(shipped, cfg)
+    k2 = args.k2 if po else n
+    start = args.student or shipped
+    loaded = load_for(start, cfg)
     expert = ModelPolicy(loaded.model, loaded.params, view="fo", greedy=True)
-    teacher, teacher_label, lanes = teacher_of(args.teacher, env, expert, args.workers)
+    teacher, teacher_label, lanes = teacher_of(
+        args.teacher, env, expert, args.workers, args.view, k2
+    )
     method = f"expert {shipped} + {teacher_label}" if "lookahead" in teacher_label else (
         teacher_label)  # fmt: skip
     chunk = max(1, min(args.episodes, LANES // lanes))
     ref = reference(n, m, label)
     num = args.instances
     fixed = fixed_instances(cfg, num, 12345)
-    rh, base = ref["rolling"][:num], ref["expert"][:num]
+    rh = rolling_at(n, m, k2)[:num]
+    if po or args.student:  # the start's own greedy rewards at the student's view
+        base = greedy_rewards(env, loaded.model, loaded.params, fixed, args.view, k2)
+    else:
+        base = ref["expert"][:num]
     taught = teacher_rewards(n, m, method, ref)
     name = f"n{n}-m{m}-{args.teacher.replace(':', '-')}"
+    if po:
+        name += f"-po{k2}"
+    if args.student:
+        name += f"-from-{Path(args.student).name}"
     options = (("lr", args.learning_rate, 1e-4), ("margin", args.min_margin, 0.0),
                ("ep", args.episodes, 256), ("epochs", args.epochs, 8))  # fmt: skip
     for flag, value, default in options:
@@ -128,8 +168,9 @@ def main(argv=None) -> int:
     run = results["runs"].setdefault(name, {"setting": [n, m], "teacher": method, "rounds": []})
     run.update(episodes_per_round=args.episodes, epochs=args.epochs, chunk=chunk,
                learning_rate=args.learning_rate, min_margin=args.min_margin,
-               expert=shipped)  # fmt: skip
-    train_cfg = ckpt.read_config(ckpt.run_path(shipped))
+               expert=shipped, start=start, view=args.view, k2=k2,
+               start_mean=float(base.mean()))  # fmt: skip
+    train_cfg = ckpt.read_config(ckpt.run_path(start))
     stage = Stage.create(train_cfg)
     params, labels, label_s = loaded.params, None, 0.0
     finished = {x["round"] for x in run["rounds"]} >= set(range(args.rounds))
@@ -138,12 +179,12 @@ def main(argv=None) -> int:
     if skip:
         print(f"=== {name}: rounds 0 to {args.rounds - 1} done ({last})", flush=True)
     for r in range(args.rounds if skip else 0, args.rounds):
-        student = ModelPolicy(loaded.model, params, view="fo", greedy=True)
+        student = ModelPolicy(loaded.model, params, view=args.view, greedy=True)
         policy = LabellingPolicy(student, teacher)
         print(f"=== {name}, round {r}: labelling {args.episodes} episodes", flush=True)
         new, timing = collect_labels(
             env, policy, jax.random.key(r), fixed_instances(cfg, args.episodes, 1000 + r),
-            chunk=chunk,
+            view=args.view, k2=k2, chunk=chunk,
         )  # fmt: skip
         label_s += timing["seconds"]
         labels = new if labels is None else merge_labels(labels, new)
@@ -154,12 +195,14 @@ def main(argv=None) -> int:
             learning_rate=args.learning_rate, min_margin=args.min_margin,
         )  # fmt: skip
         fit_s = time.perf_counter() - t0
-        rewards = greedy_rewards(env, loaded.model, params, fixed)
+        rewards = greedy_rewards(env, loaded.model, params, fixed, args.view, k2)
         save_student(args.runs / f"{name}-r{r}", train_cfg, stage, params,
-                     {"distilled_from": shipped, "teacher": method, "round": r})  # fmt: skip
+                     {"distilled_from": start, "teacher": method, "round": r,
+                      "view": args.view, "k2": k2})  # fmt: skip
         row = {
             "round": r, "labels": labels.num_labels, "labels_per_s": timing["labels_per_s"],
             "label_compile_s": timing["compile_s"], "label_minutes": label_s / 60,
+            "outside_view": timing["outside"],
             "fit_s": fit_s, "fit": history[-1], "played_reward": float(new.reward.mean()),
             "margin_quantiles": np.quantile(
                 new.margin[new.valid & np.isfinite(new.margin)], [0.1, 0.25, 0.5, 0.75, 0.9]
@@ -174,7 +217,7 @@ def main(argv=None) -> int:
         write_outputs(results, args.out, ref, (n, m))
         print(f"    round {r}: {row['labels']} labels ({row['labels_per_s']:.0f}/s), greedy "
               f"{row['mean']:.2f}, - RH {row['minus_rolling'][0]:+.2f} +- "
-              f"{row['minus_rolling'][1]:.2f}, - expert {row['minus_expert'][0]:+.2f} +- "
+              f"{row['minus_rolling'][1]:.2f}, - start {row['minus_expert'][0]:+.2f} +- "
               f"{row['minus_expert'][1]:.2f}", flush=True)  # fmt: skip
     if args.rl_iterations > 0 and args.rounds > 0:
         # PG on top of the last student, and (the control) as long from the expert itself
@@ -210,6 +253,12 @@ def _fit(run: dict) -> str:
     return text + (f", margin >= {run['min_margin']:g}" if run.get("min_margin") else "")
 
 
+def _student(run: dict) -> str:
+    view = run.get("view", "fo")
+    at = "FO" if view == "fo" else f"PO, k2 = {run['k2']}"
+    return f"{at}, from {run.get('start', run['expert'])}"
+
+
 def _ci(d) -> str:
     return "" if d is None else f"{d[0]:+.2f} +- {d[1]:.2f}"
 
@@ -217,19 +266,22 @@ def _ci(d) -> str:
 def write_outputs(results: dict, out: Path, ref: dict, setting) -> None:
     lines = [
         f"Measured on {results['machine'].get('cpu', '?')} (one process, XLA's threads). "
-        "Greedy FO rewards on the fixed instances (seed 12345), paired 95% intervals; "
-        "labels/s: the round's labelling without its compile.",
+        "Greedy rewards at the student's view on the fixed instances (seed 12345), paired "
+        "95% intervals; `- RH 0.02 s`: minus the rolling horizon at that view; `- start`: "
+        "minus the policy the student started from (the expert, unless said); labels/s: "
+        "the round's labelling without its compile.",
         "",
-        "| setting | teacher | fit | round | labels | labels/s | label min | fit accuracy "
-        "| reward | - RH 0.02 s | - expert | - teacher |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| setting | student | teacher | fit | round | labels | labels/s | label min "
+        "| fit accuracy | reward | - RH 0.02 s | - start | - teacher |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for run in results["runs"].values():
         n, m = run["setting"]
-        fit = _fit(run)
+        fit, who = _fit(run), _student(run)
         for r in sorted(run["rounds"], key=lambda x: x["round"]):
             lines.append(
-                f"| N = {n}, M = {m} | {run['teacher']} | {fit} | {r['round']} | {r['labels']} | "
+                f"| N = {n}, M = {m} | {who} | {run['teacher']} | {fit} | {r['round']} | "
+                f"{r['labels']} | "
                 f"{r['labels_per_s']:.0f} | {r['label_minutes']:.1f} | "
                 f"{r['fit']['accuracy']:.3f} | {r['mean']:.2f} | {_ci(r['minus_rolling'])} | "
                 f"{_ci(r['minus_expert'])} | {_ci(r['minus_teacher'])} |"
@@ -238,7 +290,7 @@ def write_outputs(results: dict, out: Path, ref: dict, setting) -> None:
             if key in run:
                 r = run[key]
                 lines.append(
-                    f"| N = {n}, M = {m} | {run['teacher']} | {fit} | {what} + "
+                    f"| N = {n}, M = {m} | {who} | {run['teacher']} | {fit} | {what} + "
                     f"{r['iterations']} PG iterations | | | | | {r['mean']:.2f} | "
                     f"{_ci(r['minus_rolling'])} | "
                     f"{_ci(r['minus_expert'])} | {_ci(r['minus_teacher'])} |"
@@ -255,7 +307,10 @@ def plot(results: dict, out: Path, ref: dict, setting) -> None:
     import matplotlib.pyplot as plt
 
     n, m = setting
-    runs = [r for r in results["runs"].values() if tuple(r["setting"]) == (n, m)]
+    runs = [  # the FO students: the reference lines are the full view's
+        r for r in results["runs"].values()
+        if tuple(r["setting"]) == (n, m) and r.get("view", "fo") == "fo"
+    ]  # fmt: skip
     if runs:
         fig, ax = plt.subplots(figsize=(6.4, 4))
         for i, run in enumerate(runs):

@@ -13,10 +13,17 @@ from jaxvrp import VRPTW, EnvConfig, ModelConfig, PolicyModel
 from jaxvrp.eval import fixed_instances, make_evaluator
 from jaxvrp.policy.model import ModelPolicy
 from jaxvrp.train import losses
-from jaxvrp.train.imitation import LabellingPolicy, collect_labels, fit_labels, merge_labels
+from jaxvrp.train.imitation import (
+    LabellingPolicy,
+    collect_labels,
+    fit_labels,
+    merge_labels,
+    slot_in_view,
+)
 
 CONFIG = EnvConfig(num_customers=8, num_vehicles=2)
 EPISODES = 16
+K2_PO = 3  # the PO student's view: 3 of the 8 customers
 
 
 @pytest.fixture(scope="module")
@@ -85,18 +92,66 @@ def test_fitting_to_the_labels_brings_the_student_to_the_teachers_choices(setup,
     # episodes get a margin below min_margin, and their labels must not count
     assert np.all(np.isinf(labels.margin[labels.valid]))
     low = (np.arange(EPISODES) % 2 == 0)[:, None] & labels.valid
-    marked = labels.replace(margin=np.where(low, 0.1, labels.margin))
+    # and labels outside the student's view (-1) must not count either
+    outside = (np.arange(EPISODES) % 4 == 1)[:, None] & (np.cumsum(labels.valid, 1) == 1)
+    marked = labels.replace(
+        margin=np.where(low, 0.1, labels.margin), label=np.where(outside, -1, labels.label)
+    )
     params, history = fit_labels(
         model, student_params, marked, jax.random.key(4), epochs=6, batch_episodes=8,
         learning_rate=3e-3, min_margin=0.5, progress=False,
     )  # fmt: skip
-    assert len(history) == 6
-    assert history[0]["labels_used"] == int((labels.valid & ~low).sum())
+    assert len(history) == 6 and outside.sum() == EPISODES // 4
+    assert history[0]["labels_used"] == int((labels.valid & ~low & ~outside).sum())
     assert history[-1]["imitation_loss"] < history[0]["imitation_loss"]
     live = labels.valid & ~low
     agree = np.mean(choices(params, labels)[live] == labels.label[live])
     was = np.mean(choices(student_params, labels)[live] == labels.label[live])
     assert agree > was + 0.2, (was, agree)
+
+
+@pytest.fixture(scope="module")
+def po_labels(setup):
+    """A PO student at (1, K2_PO) labelled by a PO teacher of the same view."""
+    env, model, student_params, teacher_params, instances, _, _ = setup
+    student = ModelPolicy(model, student_params, view="po", greedy=True)
+    teacher = ModelPolicy(model, teacher_params, view="po", greedy=True)
+    labels, timing = collect_labels(
+        env, LabellingPolicy(student, teacher), jax.random.key(2), instances, view="po",
+        k2=K2_PO, progress=False,
+    )  # fmt: skip
+    return labels, timing
+
+
+def test_po_labels_are_the_teachers_slots_in_the_students_view(setup, po_labels):
+    _, model, student_params, teacher_params, _, _, _ = setup
+    labels, timing = po_labels
+    obs, live = labels.states, labels.valid
+    assert labels.view == "po" and np.asarray(obs.customer_mask).sum(-1).max() == K2_PO
+    assert timing["outside"] == 0.0 and np.all(labels.label[live] >= 0)
+    greedy = jax.jit(lambda p, i, o, v: jnp.argmax(model.apply_batch(p, i, o, v)[0], -1))
+    taught = np.asarray(greedy(teacher_params, labels.instances, obs, live))
+    np.testing.assert_array_equal(labels.label[live], taught[live])
+    own = np.asarray(greedy(student_params, labels.instances, obs, live))
+    assert np.any(own[live] != labels.label[live])  # the test can tell them apart
+    with pytest.raises(ValueError, match="one view"):
+        merge_labels(labels, setup[5])
+
+
+def test_a_node_maps_to_its_slot_in_the_view_and_outside_it_to_minus_one(po_labels):
+    obs, live = po_labels[0].states, po_labels[0].valid
+    nodes, mask = np.asarray(obs.customer_nodes), np.asarray(obs.customer_mask)
+    first = mask[..., 0] & live  # decisions whose view holds a customer
+    assert first.sum() > 10
+    at_slot = np.asarray(slot_in_view(obs, jnp.asarray(nodes[..., 0]), jnp.asarray(first)))
+    np.testing.assert_array_equal(at_slot[first], 1)
+    customers = np.arange(1, CONFIG.num_customers + 1)
+    seen = ((nodes[..., None, :] == customers[:, None]) & mask[..., None, :]).any(-1)
+    unseen = 1 + np.argmax(~seen, axis=-1)  # the lowest customer the view does not hold
+    out = np.asarray(slot_in_view(obs, jnp.asarray(unseen), jnp.asarray(live)))
+    np.testing.assert_array_equal(out[live], -1)
+    depot = np.asarray(slot_in_view(obs, jnp.zeros_like(obs.customer_nodes[..., 0]), live))
+    np.testing.assert_array_equal(depot, 0)
 
 
 def test_merged_label_sets_hold_every_episode_in_order(setup):
@@ -132,3 +187,8 @@ def test_bad_settings_raise_naming_the_argument(setup):
         fit_labels(model, student_params, labels, jax.random.key(0), batch_episodes=EPISODES + 1)
     with pytest.raises(ValueError, match="epochs"):
         fit_labels(model, student_params, labels, jax.random.key(0), epochs=0)
+    policy = LabellingPolicy(student, student)
+    with pytest.raises(ValueError, match="view"):
+        collect_labels(setup[0], policy, jax.random.key(0), setup[4], view="full")
+    with pytest.raises(ValueError, match=r"k2 must be an int in \[1, 8\]"):
+        collect_labels(setup[0], policy, jax.random.key(0), setup[4], view="po", k2=9)

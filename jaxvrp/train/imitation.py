@@ -12,13 +12,20 @@ JAX, batched, with no solver process.
 - `LabellingPolicy(student, teacher, mix)`: a rollout `Policy` that asks both, plays the
   student's choice (the teacher's with probability `mix`, DAgger's beta) and records the
   teacher's in `info["label"]`; one `rollout` collects the states and their labels.
-- `collect_labels` plays it on a set of instances and keeps each episode's states
-  (`Labels`, on the host; `merge_labels` aggregates rounds).
+- `collect_labels` plays it on a set of instances and keeps each episode's states, or
+  for a PO student its observations (`Labels`, on the host; `merge_labels` aggregates
+  rounds).
 - `fit_labels` fits a policy's parameters to them (`losses.imitation_loss`, Adam, whole
   episodes per minibatch so each builds its per-episode cache once).
 
-Labels are over nodes (the teacher's node), the student is fitted on the FO view in
-node order (`PolicyModel.apply_batch` on the recorded states): stage 1's policy.
+Labels are slots of the student's view. With `view="fo"` (stage 1's policy) the
+student reads the FO view in node order (`PolicyModel.apply_batch` on the recorded
+states), so a label is the teacher's node; with `view="po"` (a PO student at (k1, k2))
+it reads the acting vehicle's recorded observations, and the teacher's node becomes its
+slot there (0 the depot, 1 + j the j-th customer slot), or -1 where the teacher chose a
+customer outside the view (a teacher that sees more than the student: such labels are
+kept, counted and not fitted). A PO student's teacher should see what it sees: the
+rolling horizon with `view="po"` plans on the acting vehicle's observation only.
 
 The teacher is handed the whole state, true unknowns included. Lookahead reads none of
 them (it plays on resampled futures) and the rolling horizon plans at the mean speed on
@@ -41,7 +48,7 @@ from flax import struct
 
 from jaxvrp.env.dynamics import VRPTW
 from jaxvrp.env.rollout import episode_outcomes, rollout
-from jaxvrp.env.types import Instance, State, TimeStep
+from jaxvrp.env.types import Instance, Observation, State, TimeStep
 from jaxvrp.policy.model import PolicyModel
 from jaxvrp.train import losses
 
@@ -99,18 +106,21 @@ def _margin(info: dict) -> jax.Array:
 
 @struct.dataclass
 class Labels:
-    """Labelled episodes, on the host (numpy): `instances` [E], `states` [E, T] (the
-    recorded states, without their instance), `valid` [E, T] (the live decisions),
-    `label` [E, T] int32 (the teacher's node; 0 where not live), `margin` [E, T] (the
-    teacher's margin, `LabellingPolicy`) and `reward` [E] (the total reward of the
-    episode as played)."""
+    """Labelled episodes, on the host (numpy): `instances` [E], `states` [E, T] (view
+    "fo": the recorded states, without their instance; view "po": the acting vehicle's
+    recorded observations), `valid` [E, T] (the live decisions), `label` [E, T] int32
+    (the teacher's choice as a slot of the view: the node itself for "fo"; for "po" 0
+    the depot, 1 + j the j-th customer slot, -1 outside the view; 0 where not live),
+    `margin` [E, T] (the teacher's margin, `LabellingPolicy`), `reward` [E] (the total
+    reward of the episode as played) and `view` (static)."""
 
     instances: Instance
-    states: State
+    states: State | Observation
     valid: np.ndarray
     label: np.ndarray
     margin: np.ndarray
     reward: np.ndarray
+    view: str = struct.field(pytree_node=False, default="fo")
 
     @property
     def num_episodes(self) -> int:
@@ -126,6 +136,9 @@ def merge_labels(*sets: Labels) -> Labels:
     steps T must agree (the same environment)."""
     if not sets:
         raise ValueError("merge_labels needs at least one set")
+    views = sorted({s.view for s in sets})
+    if len(views) > 1:
+        raise ValueError(f"merge_labels needs sets of one view; got {', '.join(views)}")
     return jax.tree.map(lambda *x: np.concatenate(x, axis=0), *sets)
 
 
@@ -135,14 +148,27 @@ def collect_labels(
     key: jax.Array,
     instances: Instance,
     *,
+    view: str = "fo",
+    k1: int | None = None,
+    k2: int | None = None,
     chunk: int | None = None,
     progress: bool = True,
 ) -> tuple[Labels, dict[str, float]]:
-    """Plays `policy` on `instances` [E] at the full view (k1 = M-1, k2 = N), `chunk`
-    episodes at a time (default all; one compiled program), and returns the labelled
-    episodes and their timing: `labels`, `seconds` and `labels_per_s` of the runs, the
-    compile apart (`compile_s`). Consumes `key`."""
+    """Plays `policy` on `instances` [E] at the view (k1, k2) (default the full view,
+    M-1 and N), `chunk` episodes at a time (default all; one compiled program), and
+    returns the labelled episodes for a student of `view` ("fo": the states and the
+    teacher's nodes; "po": the observations and the teacher's slots in them, `Labels`)
+    and their timing: `labels`, `seconds` and `labels_per_s` of the runs, the compile
+    apart (`compile_s`), and `outside`, the share of the labels outside the view.
+    Consumes `key`."""
     cfg = env.config
+    if view not in ("fo", "po"):
+        raise ValueError(f"view must be 'fo' or 'po'; got {view!r}")
+    k1 = cfg.num_vehicles - 1 if k1 is None else k1
+    k2 = cfg.num_customers if k2 is None else k2
+    for name, value, top in (("k1", k1, cfg.num_vehicles - 1), ("k2", k2, cfg.num_customers)):
+        if not (isinstance(value, int) and 1 <= value <= top):
+            raise ValueError(f"{name} must be an int in [1, {top}]; got {value!r}")
     count = int(instances.due.shape[0])
     chunk = count if chunk is None else min(chunk, count)
     if chunk < 1:
@@ -151,14 +177,19 @@ def collect_labels(
     @jax.jit
     def play(key, instances):
         b = instances.due.shape[0]
-        k1 = jnp.full((b,), cfg.num_vehicles - 1, jnp.int32)
-        k2 = jnp.full((b,), cfg.num_customers, jnp.int32)
-        states, ts = jax.vmap(env.init)(instances, k1, k2)
-        final, _, traj = rollout(
-            env, policy, key, states, ts, policy.init_carry(states), record_states=True
+        states, ts = jax.vmap(env.init)(
+            instances, jnp.full((b,), k1, jnp.int32), jnp.full((b,), k2, jnp.int32)
         )
+        final, _, traj = rollout(
+            env, policy, key, states, ts, policy.init_carry(states),
+            record_states=view == "fo", record_observations=view == "po",
+        )  # fmt: skip
         reward = episode_outcomes(final, traj)["reward"]
-        return traj.state, traj.valid, traj.info["label"], traj.info["margin"], reward
+        label = traj.info["label"]
+        if view == "fo":
+            return traj.state, traj.valid, label, traj.info["margin"], reward
+        slot = slot_in_view(traj.observation, label, traj.valid)
+        return traj.observation, traj.valid, slot, traj.info["margin"], reward
 
     keys = jax.random.split(key, count)
     t0 = time.perf_counter()
@@ -176,14 +207,24 @@ def collect_labels(
             print(f"  labels: {start + size}/{count} episodes, {done} labels", flush=True)
     seconds = time.perf_counter() - t0 - compile_s
     states, valid, label, margin, reward = jax.tree.map(lambda *x: np.concatenate(x), *parts)
-    labels = Labels(jax.device_get(instances), states, valid, label, margin, reward)
+    labels = Labels(jax.device_get(instances), states, valid, label, margin, reward, view)
     n = labels.num_labels
     return labels, {
         "labels": n,
         "seconds": seconds,
         "compile_s": compile_s,
         "labels_per_s": n / max(seconds, 1e-9),
+        "outside": float((valid & (label < 0)).sum() / max(n, 1)),
     }
+
+
+def slot_in_view(observation: Observation, node: jax.Array, valid: jax.Array) -> jax.Array:
+    """[...] int32 the slot of `node` [...] in `observation` [...] (0 the depot, 1 + j
+    the j-th customer slot holding it), -1 where the node is not an observed pending
+    customer of the view, 0 where not `valid`."""
+    hit = (observation.customer_nodes == node[..., None]) & observation.customer_mask
+    slot = jnp.where(hit.any(-1), 1 + jnp.argmax(hit, axis=-1), -1)
+    return jnp.where(valid, jnp.where(node == 0, 0, slot), 0).astype(jnp.int32)
 
 
 def fit_labels(
@@ -199,11 +240,11 @@ def fit_labels(
     min_margin: float = 0.0,
     progress: bool = True,
 ) -> tuple[Params, list[dict[str, float]]]:
-    """`params` fitted to `labels` by the cross-entropy toward the teacher's nodes
-    (`losses.imitation_loss`) on the FO view: `epochs` passes over the episodes in a
+    """`params` fitted to `labels` by the cross-entropy toward the teacher's slots
+    (`losses.imitation_loss`) on the labels' view: `epochs` passes over the episodes in a
     fresh random order each (from `key`), `batch_episodes` whole episodes a step, Adam.
-    Only labels whose teacher margin is at least `min_margin` count (a lookahead's
-    near-ties are noise: its scores are means over a few futures). Returns the
+    Only labels inside the view whose teacher margin is at least `min_margin` count (a
+    lookahead's near-ties are noise: its scores are means over a few futures). Returns the
     parameters and one metrics row per epoch (loss, accuracy: the share of the labels
     that are the student's most likely node)."""
     for name, value in (("epochs", epochs), ("batch_episodes", batch_episodes)):
@@ -230,7 +271,8 @@ def fit_labels(
         updates, opt_state = opt.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, metrics
 
-    used = labels.valid & (labels.margin >= min_margin)
+    used = labels.valid & (labels.label >= 0) & (labels.margin >= min_margin)
+    slots = np.maximum(labels.label, 0)  # outside the view: not used, any slot will do
     history = []
     steps = count // batch_episodes
     for epoch in range(epochs):
@@ -242,7 +284,7 @@ def fit_labels(
             idx = order[s * batch_episodes : (s + 1) * batch_episodes]
             batch = jax.tree.map(
                 lambda x, idx=idx: jnp.asarray(x[idx]),
-                (labels.instances, labels.states, labels.valid, used, labels.label),
+                (labels.instances, labels.states, labels.valid, used, slots),
             )
             params, opt_state, metrics = step(params, opt_state, batch)
             n = int(used[idx].sum())
