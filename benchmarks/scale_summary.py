@@ -13,6 +13,10 @@ output folders (sweep.json and rewards.npz):
         # each method labelled with a shipped policy's name against the figures recorded
         # beside it (figures.json), the same set and view: then, now, the difference and
         # whether now is no worse than then by more than the recorded 95% CI
+    python benchmarks/scale_summary.py headline DIR [DIR ...] [--methods A ...]
+        [--baseline rolling_horizon] [--views full 99:20]
+        # per set and view, the baseline's mean and each method minus it (paired, 95% CI,
+        # bold where the whole interval is above zero), and how many cells are
     python benchmarks/scale_summary.py curves RUN [RUN ...] [--windows 10]
         # training runs (their metrics.jsonl): mean training reward in equal windows of
         # instances seen, and the wall time of the training chunks
@@ -201,6 +205,51 @@ def curves(runs: list[Path], windows: int) -> str:
     return "\n".join(lines)
 
 
+def headline(folders: list[Path], methods: list[str] | None, baseline: str,
+             views: list[str]) -> str:  # fmt: skip
+    """Every method minus `baseline`, per set of each folder and per view (paired on the
+    set's instances), as one table; a method missing at a cell leaves it blank."""
+    cells, lines, ahead, behind, count = [], [], 0, 0, 0
+    for folder in folders:
+        rows, rewards = load(folder)
+        for set_name in dict.fromkeys(r["set"] for r in rows):
+            r0 = next(r for r in rows if r["set"] == set_name)
+            for view in views:
+                k1, k2 = view_of(view, r0["N"], r0["M"])
+                if (set_name, baseline, k1, k2) in rewards:
+                    cells.append((folder, set_name, k1, k2, r0["N"], r0["M"], rewards))
+    if methods is None:
+        names = {key[1] for *_, rewards in cells for key in rewards}
+        methods = sorted(names - {baseline})
+    head = f"| set | view | {baseline} | " + " | ".join(f"{m} - it" for m in methods) + " |"
+    lines += [head, "|" + "---|" * (3 + len(methods))]
+    for folder, set_name, k1, k2, n, m, rewards in cells:
+        base = rewards[(set_name, baseline, k1, k2)]
+        mean, half = mean_ci(base)
+        view = "full" if (k1, k2) == (m - 1, n) else f"k2 = {k2}"
+        row = [f"{set_name} ({folder.name})", view, f"{mean:.2f} +- {half:.2f}"]
+        for method in methods:
+            key = (set_name, method, k1, k2)
+            if key not in rewards:
+                row.append("")
+                continue
+            d_mean, d_half = mean_ci(rewards[key] - base)
+            text = f"{d_mean:+.2f} +- {d_half:.2f}"
+            count += 1
+            if d_mean - d_half > 0:
+                ahead, text = ahead + 1, f"**{text}**"
+            elif d_mean + d_half < 0:
+                behind += 1
+            row.append(text)
+        lines.append("| " + " | ".join(row) + " |")
+    lines.append(
+        f"\nOf {count} cells: ahead of {baseline} with the whole 95% interval {ahead}, "
+        f"behind with the whole interval {behind}, the interval across zero "
+        f"{count - ahead - behind}."
+    )
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -221,11 +270,18 @@ def main() -> None:
     v.add_argument("folders", nargs="+", type=Path)
     h = sub.add_parser("shipped")
     h.add_argument("folder", type=Path)
+    hl = sub.add_parser("headline")
+    hl.add_argument("folders", nargs="+", type=Path)
+    hl.add_argument("--methods", nargs="+", help="default: every method but the baseline")
+    hl.add_argument("--baseline", default="rolling_horizon")
+    hl.add_argument("--views", nargs="+", default=["full", "99:20"])
     c = sub.add_parser("curves")
     c.add_argument("runs", nargs="+", type=Path)
     c.add_argument("--windows", type=int, default=10)
     args = parser.parse_args()
-    if args.command == "curves":
+    if args.command == "headline":
+        print(headline(args.folders, args.methods, args.baseline, args.views))
+    elif args.command == "curves":
         print(curves(args.runs, args.windows))
     elif args.command == "shipped":
         print(shipped(args.folder))
