@@ -22,6 +22,10 @@ seed).
 
     python benchmarks/baselines.py --settings 50:5 --stages expert --seeds 0 \\
         --arms critic shared-k8     # one pair, about 80 minutes on the 2-core host
+    python benchmarks/baselines.py --settings 100:10 --stages expert --seeds 1 \
+        --arms critic &             # N = 100, M = 10: about an hour a run, with
+    python benchmarks/baselines.py --settings 100:10 --stages expert --seeds 1 \
+        --arms shared-k8            # the other arm beside it (results merge)
     python benchmarks/baselines.py  # the whole A/B (about 16 hours here)
 """
 
