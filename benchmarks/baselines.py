@@ -41,7 +41,15 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import greedy_rewards, machine_info, matmul_peak, paired, stamp
+from common import (
+    ROLLING_SWEEPS,
+    greedy_rewards,
+    machine_info,
+    matmul_peak,
+    paired,
+    rolling_rewards,
+    stamp,
+)
 
 from jaxvrp import VRPTW, EnvConfig, parallel
 from jaxvrp.eval import fixed_instances, load_for
@@ -58,7 +66,6 @@ ARMS = {
 EXPERT_RECIPE = {(50, 5): "cpu-expert-m5", (100, 10): "cpu-expert-n100"}
 MACOPO_ITERATIONS = {(50, 5): 400, (100, 10): 200}
 SEEDS = {"expert": [0, 1, 2], "macopo": [1, 2, 3]}
-ROLLING = {5: ROOT / "results/scale/rolling-m5", 10: ROOT / "results/scale/rolling-m10"}
 K2_PO = 20
 
 
@@ -173,9 +180,8 @@ def write_outputs(results: dict, out: Path) -> None:
             d = paired(np.concatenate([a for a, _ in pairs]), np.concatenate([b for _, b in pairs]))
             vs = f"{d[0]:+.2f} +- {d[1]:.2f}"
         rh = ""
-        if m in ROLLING:  # the re-planner at the run's own view: full, or k2 = 20
-            data = np.load(ROLLING[m] / "rewards.npz")
-            ref = data[f"N={n}, M={m}|rolling_horizon|{m - 1}|{n if stage == 'expert' else K2_PO}"]
+        if m in ROLLING_SWEEPS:  # the re-planner at the run's own view: full, or k2 = 20
+            ref = rolling_rewards(n, m, n if stage == "expert" else K2_PO)
             d = paired(rewards, np.tile(ref[: len(rs[0]["rewards"])], len(rs)))
             rh = f"{d[0]:+.2f} +- {d[1]:.2f}"
         minutes = np.mean([r["train_minutes"] for r in rs])

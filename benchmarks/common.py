@@ -14,6 +14,11 @@ import time
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent.parent / "results"
+# The rolling-horizon sweeps (0.02 s a re-plan, 200 fixed instances, seed 12345) by fleet
+# size M: every benchmark that pairs a policy with the re-planner reads them.
+ROLLING_SWEEPS = {
+    m: Path(__file__).resolve().parent / f"results/scale/rolling-m{m}" for m in (5, 10)
+}
 
 # Core setups on a CPU host. Each runs in its own process, since XLA reads these at start.
 SETUPS = {
@@ -178,6 +183,15 @@ def paired(a, b) -> tuple[float, float]:
     d = np.asarray(a, float) - np.asarray(b, float)
     ci = 1.96 * d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("nan")
     return float(d.mean()), float(ci)
+
+
+def rolling_rewards(n: int, m: int, k2: int | None = None):
+    """Rewards [200] of the rolling horizon (0.02 s) at (M-1, `k2`) (default N, the full
+    view) on the fixed instances of the sweep at fleet size `m` (`ROLLING_SWEEPS`)."""
+    import numpy as np
+
+    data = np.load(ROLLING_SWEEPS[m] / "rewards.npz")
+    return data[f"N={n}, M={m}|rolling_horizon|{m - 1}|{n if k2 is None else k2}"]
 
 
 def greedy_rewards(env, model, params, instances, view: str = "fo", k2: int | None = None):

@@ -41,8 +41,8 @@ import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import greedy_rewards, machine_info, matmul_peak, paired, stamp
-from lookahead import EXPERTS, REFERENCE, reference
+from common import greedy_rewards, machine_info, matmul_peak, paired, rolling_rewards, stamp
+from lookahead import EXPERTS, reference
 
 from jaxvrp import VRPTW, EnvConfig, parallel
 from jaxvrp.eval import fixed_instances, load_for
@@ -80,18 +80,12 @@ def teacher_rewards(n: int, m: int, method: str, ref: dict) -> np.ndarray | None
     """The teacher's rewards on the fixed instances, where a benchmark measured them."""
     if method.startswith("rolling horizon (0.02 s"):
         k2 = int(method.split("k2 = ")[1].rstrip(")")) if "k2 = " in method else n
-        return rolling_at(n, m, k2)
+        return rolling_rewards(n, m, k2)
     if not LOOKAHEAD_JSON.exists():
         return None
     rows = json.loads(LOOKAHEAD_JSON.read_text())["rows"]
     hit = [r for r in rows if (r["N"], r["M"], r["method"]) == (n, m, method)]
     return np.asarray(hit[0]["rewards"]) if hit else None
-
-
-def rolling_at(n: int, m: int, k2: int) -> np.ndarray:
-    """The rolling horizon's (0.02 s) rewards on the fixed instances at (M-1, k2)."""
-    data = np.load(REFERENCE[m] / "rewards.npz")
-    return data[f"N={n}, M={m}|rolling_horizon|{m - 1}|{k2}"]
 
 
 def save_student(out: Path, config, stage: Stage, params, info: dict) -> None:
@@ -145,7 +139,7 @@ def main(argv=None) -> int:
     ref = reference(n, m, label)
     num = args.instances
     fixed = fixed_instances(cfg, num, 12345)
-    rh = rolling_at(n, m, k2)[:num]
+    rh = rolling_rewards(n, m, k2)[:num]
     if po or args.student:  # the start's own greedy rewards at the student's view
         base = greedy_rewards(env, loaded.model, loaded.params, fixed, args.view, k2)
     else:

@@ -21,11 +21,8 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from baselines import ROLLING
-from common import greedy_rewards, machine_info, markdown_table, paired, stamp
+from common import greedy_rewards, machine_info, markdown_table, paired, rolling_rewards, stamp
 
 from jaxvrp import VRPTW, EnvConfig, parallel
 from jaxvrp.eval import fixed_instances, load_for
@@ -64,7 +61,7 @@ def main(argv=None) -> int:
         for label, policy in (("source", args.source), ("fine-tuned", str(run))):
             loaded = load_for(policy, env_config)
             rewards[label, num] = greedy_rewards(env, loaded.model, loaded.params, instances)
-    rolling = np.load(ROLLING[m] / "rewards.npz")[f"N={n}, M={m}|rolling_horizon|{m - 1}|{n}"]
+    rolling = rolling_rewards(n, m)
     result = {
         "source": args.source, "run": str(run), "N": n, "M": m, "iterations": args.iterations,
         "learning_rate": args.learning_rate, "seed": args.seed, "train_minutes": minutes,

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine_info, matmul_peak, paired, stamp
+from common import ROLLING_SWEEPS, machine_info, matmul_peak, paired, stamp
 
 from jaxvrp import VRPTW, EnvConfig, make_earliest_due_feasible
 from jaxvrp.eval import fixed_instances, load_for, make_evaluator
@@ -48,11 +48,10 @@ EXPERTS = {
     (100, 5): ("cpu-mixed-expert", "fo-mixed"),
     (50, 10): ("cpu-expert", "fo-n50-m10"),
 }
-REFERENCE = {5: ROOT / "results/scale/rolling-m5", 10: ROOT / "results/scale/rolling-m10"}
 
 
 def reference(n: int, m: int, expert_label: str) -> dict:
-    folder = REFERENCE[m]
+    folder = ROLLING_SWEEPS[m]
     data = np.load(folder / "rewards.npz")
     timings = json.loads((folder / "sweep.json").read_text())["timings"]
     tag = f"N={n}, M={m}"
