@@ -4,12 +4,15 @@ shared baselines over K rollouts of each instance (`TrainConfig.baseline`,
 the same episodes an iteration, each arm's wall time measured and stated).
 
 Recipes (each arm changes only the baseline fields):
-- expert, N = 50, M = 5 and N = 100, M = 10: the shipped `cpu-expert-m5` /
-  `cpu-expert-n100` runs' own config.json (batch 256, 2,100 iterations, cosine, two host
-  devices), seeds 0, 1, 2;
+- expert, N = 50, M = 5 and N = 100, M = 10: the cpu preset with the cosine schedule on
+  two host devices (batch 256, 2,100 iterations; the recipe the first `cpu-expert-m5` /
+  `cpu-expert-n100` were trained with), seeds 0, 1, 2;
 - macopo at k2 = 20 (k1 = M-1), guided by that setting's shipped expert: the scale
   study's pairs (`benchmarks/scale_study.sh pairs`: the cpu preset, 400 / 200
-  iterations), seeds 1, 2, 3.
+  iterations), seeds 1, 2, 3. The runs in results/baselines at N = 100, M = 10 were
+  guided by the `cpu-expert-n100` trained with the recipe above (shipped until
+  2026-12-25; `git log jaxvrp/policies/cpu-expert-n100` has it); a rerun now takes
+  the fine-tuned one that replaced it.
 
 Every run trains into `--runs` (kill-safe: a rerun resumes the runs not finished and
 skips those done), then its final policy is evaluated greedily on the 200 fixed
@@ -63,7 +66,7 @@ ARMS = {
     "both-k8": {"baseline": "both", "rollouts_per_instance": 8, "augment": True},
     "shared-k4": {"baseline": "shared", "rollouts_per_instance": 4, "augment": True},
 }
-EXPERT_RECIPE = {(50, 5): "cpu-expert-m5", (100, 10): "cpu-expert-n100"}
+GUIDE = {(50, 5): "cpu-expert-m5", (100, 10): "cpu-expert-n100"}  # MACOPO's expert
 MACOPO_ITERATIONS = {(50, 5): 400, (100, 10): 200}
 SEEDS = {"expert": [0, 1, 2], "macopo": [1, 2, 3]}
 K2_PO = 20
@@ -71,7 +74,10 @@ K2_PO = 20
 
 def recipe(stage: str, n: int, m: int, seed: int, arm: str, scale: float) -> TrainConfig:
     if stage == "expert":
-        base = read_config(run_path(EXPERT_RECIPE[(n, m)]))
+        base = TrainConfig.preset(
+            "cpu", "expert", env=EnvConfig().at_size(n, m), lr_schedule="cosine",
+            num_devices=2,
+        )  # fmt: skip
     else:
         base = TrainConfig.preset(
             "cpu", "macopo", env=EnvConfig().at_size(n, m), k1_range=(m - 1, m - 1),
@@ -128,7 +134,7 @@ def main(argv=None) -> int:
                     if name in done:
                         continue
                     config = recipe(stage, n, m, seed, arm, args.scale)
-                    expert = run_path(EXPERT_RECIPE[(n, m)]) if stage == "macopo" else None
+                    expert = run_path(GUIDE[(n, m)]) if stage == "macopo" else None
                     out = args.runs / name
                     print(f"=== {name}: {config.iterations} iterations", flush=True)
                     t0 = time.perf_counter()

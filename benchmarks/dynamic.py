@@ -4,7 +4,7 @@ customers it knows, the earliest-due rule, and the hindsight plan (which knows e
 request and every realised speed in advance: the ceiling, not a policy).
 
 Per setting (N = 50, M = 5 and N = 100, M = 10):
-- an expert: the shipped `cpu-expert-m5` / `cpu-expert-n100` recipe (config.json: batch
+- an expert: the A/B's expert recipe (benchmarks/baselines.py: the cpu preset, batch
   256, 2,100 iterations, cosine, two host devices) with `dynamic_ratio = 0.5`;
 - MACOPO at k2 = 20 (k1 = M-1) guided by that expert: the A/B's MACOPO recipe
   (benchmarks/baselines.py: the cpu preset, 400 / 200 iterations) on the same dynamic
@@ -44,7 +44,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax
-from baselines import EXPERT_RECIPE, K2_PO, recipe
+from baselines import GUIDE, K2_PO, recipe
 from common import machine_info, markdown_table, paired, stamp
 
 from jaxvrp import VRPTW, cli, heuristic_policies, parallel
@@ -215,7 +215,7 @@ def main(argv=None) -> int:
                 results["runs"][run.name] = {
                     "iterations": config.iterations, "train_minutes": minutes,
                 }  # fmt: skip
-            static = EXPERT_RECIPE[(n, m)]
+            static = GUIDE[(n, m)]  # the setting's shipped (static) expert
             assert read_config(run_path(static)).env.dynamic_ratio == 0.0
             t0 = time.perf_counter()
             cli.main([

@@ -41,10 +41,10 @@ from jaxvrp.policy.model import ModelPolicy
 ROOT = Path(__file__).resolve().parent
 ANCHOR = [None]  # the matmul anchor of this invocation, written into every row it adds
 # The best learned FO expert per setting with the full view (RESULTS.md, "The headline"),
-# as shipped, with its label in the reference folder.
+# as shipped, with its label in the reference folder (`--expert NAME:LABEL` for another).
 EXPERTS = {
     (50, 5): ("cpu-expert-m5", "fo-n50-m5"),
-    (100, 10): ("cpu-expert-m5", "fo-n50-m5"),
+    (100, 10): ("cpu-expert-n100", "fo-n100-m10"),
     (100, 5): ("cpu-mixed-expert", "fo-mixed"),
     (50, 10): ("cpu-expert", "fo-n50-m10"),
 }
@@ -103,6 +103,9 @@ def main(argv=None) -> int:
     p.add_argument("--bases", nargs="*", default=["expert", "edd"], choices=["expert", "edd"])
     p.add_argument("--depth", type=int, default=None, help="continue for this many decisions")
     p.add_argument("--lanes", type=int, default=4096, help="continuations run at once")
+    p.add_argument("--expert", default=None, metavar="NAME:LABEL",
+                   help="the expert base: a shipped policy and its label in the reference "
+                   "folder (default: the setting's best, EXPERTS)")  # fmt: skip
     p.add_argument("--out", type=Path, default=ROOT / "results/lookahead")
     p.add_argument("--rolling", nargs="*", type=Path, default=[],
                    help="more sweep folders with the rolling horizon on the same instances "
@@ -122,7 +125,7 @@ def main(argv=None) -> int:
 
     for text in args.settings:
         n, m = (int(x) for x in text.split(":"))
-        shipped, label = EXPERTS[(n, m)]
+        shipped, label = args.expert.split(":") if args.expert else EXPERTS[(n, m)]
         base_cfg = EnvConfig().at_size(n, m)
         env = VRPTW(base_cfg)
         instances = fixed_instances(base_cfg, args.instances, 12345)
@@ -244,7 +247,8 @@ def plot_fronts(results: dict, out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    colours = {"expert": "tab:blue", "edd": "tab:orange"}
+    palette = iter(["tab:blue", "tab:green", "tab:purple", "tab:brown", "tab:olive"] * 9)
+    colours = {"earliest due": "tab:orange"}
     for n, m in sorted({(r["N"], r["M"]) for r in results["rows"]}):
         rows = [r for r in results["rows"] if (r["N"], r["M"]) == (n, m)]
         fig, ax = plt.subplots(figsize=(7.5, 4.8))
@@ -257,7 +261,9 @@ def plot_fronts(results: dict, out: Path) -> None:
                 continue
             if r["kind"] == "lookahead":
                 group = f"lookahead over {r['base_method']}"
-                colour, marker = colours[r["base"]], "o"
+                if r["base_method"] not in colours:
+                    colours[r["base_method"]] = next(palette)
+                colour, marker = colours[r["base_method"]], "o"
                 text = f"{r['scenarios']}/{'all' if r['candidates'] is None else r['candidates']}"
                 text += "" if r.get("depth") is None else f"/d{r['depth']}"
             elif r["kind"] == "greedy":

@@ -5,17 +5,19 @@
 #
 #   bash benchmarks/scale_study.sh widths       # FO experts at N = 50, M = 5: width 32 / 64 / 128
 #   bash benchmarks/scale_study.sh experts      # FO experts at N = 100, M = 10 and on mixed sizes
+#   bash benchmarks/scale_study.sh finetune     # the N = 50, M = 5 expert trained on at N = 100, M = 10
 #   bash benchmarks/scale_study.sh mixed        # MACOPO PO policy on mixed sizes, k2 ~ U(10, 50)
 #   bash benchmarks/scale_study.sh mixed1k      # both fine-tuned on mixed sizes up to N = 1,000
 #   bash benchmarks/scale_study.sh transformer  # the transformer variant against fast, N = 20
 #   bash benchmarks/scale_study.sh pairs [m5|n100]  # MACOPO / MAPG at k2 = 20, three seeds, two settings
 #   bash benchmarks/scale_study.sh ablation     # MACOPO with beta1 held against the cross-entropy
 #   bash benchmarks/scale_study.sh evaluate     # the study's sweeps (benchmarks/RESULTS.md); or
-#     evaluate-main (experts and mixed runs), evaluate-mixed1k, evaluate-pairs [m5|n100],
+#     evaluate-main (experts and mixed runs: evaluate-settings, then evaluate-scale-up), evaluate-mixed1k, evaluate-pairs [m5|n100],
 #     evaluate-ablation, evaluate-transformer alone
 #   bash benchmarks/scale_study.sh all          # every part, in this order
 #
-# RUNS (default runs/scale) holds the run directories. On a 2-core CPU every run uses the
+# RUNS (default runs/scale) holds the run directories; EXPERT_M5, EXPERT_N100, EXPERT_MIXED
+# and MACOPO_MIXED name other ones (a directory or a shipped name) for the parts that read them. On a 2-core CPU every run uses the
 # two host devices (--num-devices 2); wall times are in each run's metrics.jsonl.
 set -euo pipefail
 RUNS=${RUNS:-runs/scale}
@@ -47,9 +49,18 @@ widths() {
 MIXED=(--env.num-customers 100 --env.num-vehicles 25 --env.num-customers-range 20 100
   --env.num-vehicles-range 3 25)
 
-experts() {
+experts() {  # expert-n100 was cpu-expert-n100 until the fine-tune below replaced it
   train "$RUNS/expert-n100" --stage expert --env.num-customers 100 --env.num-vehicles 10 --seed 0
   train "$RUNS/expert-mixed" --stage expert "${MIXED[@]}" --seed 0
+}
+
+# The shipped N = 50, M = 5 expert (cpu-expert-m5, the widths' d64 run) trained on at N = 100,
+# M = 10 for 400 iterations at a smaller step: above expert-n100 (trained there from scratch
+# for 2,100 iterations) on the study's instances, so shipped as cpu-expert-n100
+# (benchmarks/finetune.py measures the same run against its source and the rolling horizon).
+finetune() {
+  train "$RUNS/expert-n100-ft" --stage expert --env.num-customers 100 --env.num-vehicles 10 \
+    --init-from cpu-expert-m5 --iterations 400 --learning-rate 3e-4 --seed 7
 }
 
 # k1 = M-1 of each instance (clamped), k2 ~ U(10, 50) clamped to its n. MACOPO plays the
@@ -102,7 +113,8 @@ pairs() {  # MACOPO against MAPG at k2 = 20 (k1 = M-1) where the view costs the 
       env=(--env.num-customers 50 --env.num-vehicles 5 --k1-range 4 4); expert="${EXPERT_M5:-$RUNS/expert-m5-d64}"
       iterations=400
     else
-      env=(--env.num-customers 100 --env.num-vehicles 10 --k1-range 9 9); expert="$RUNS/expert-n100"
+      env=(--env.num-customers 100 --env.num-vehicles 10 --k1-range 9 9)
+      expert="${EXPERT_N100:-$RUNS/expert-n100-ft}"
       iterations=200
     fi
     for seed in 1 2 3; do
@@ -125,10 +137,16 @@ ablation() {  # the literal eq. 19: beta1 held against H(mu~ || pi) instead of K
 OUT=${OUT:-benchmarks/results/scale}
 
 evaluate_main() {  # needs the experts and the mixed runs
-  local m5=${EXPERT_M5:-$RUNS/expert-m5-d64}
-  local runs=(cpu-expert "$m5" "$RUNS/expert-n100" "$RUNS/expert-mixed" "$RUNS/macopo-mixed-k2")
+  evaluate_settings
+  evaluate_scale_up
+}
+
+evaluate_settings() {  # the four settings, the rolling horizon beside, Solomon
+  local m5=${EXPERT_M5:-$RUNS/expert-m5-d64} n100=${EXPERT_N100:-$RUNS/expert-n100-ft}
+  local mixed=${EXPERT_MIXED:-$RUNS/expert-mixed} macopo=${MACOPO_MIXED:-$RUNS/macopo-mixed-k2}
+  local runs=(cpu-expert "$m5" "$n100" "$mixed" "$macopo")
   local labels=(fo-n50-m10 fo-n50-m5 fo-n100-m10 fo-mixed macopo-mixed)
-  local common=(--label "${labels[@]}" --expert "$RUNS/expert-mixed" --views 99:100 99:20 --workers 2)
+  local common=(--label "${labels[@]}" --expert "$mixed" --views 99:100 99:20 --workers 2)
   # Every policy at the four settings, 1,000 fixed instances: the full view and k2 = 20.
   # The hindsight reference on these instances (seed 12345) is the reproduction's
   # (benchmarks/results/reproduction/sweep and sweep-m5, 0.3 / 1.0 s); the rolling sweeps
@@ -146,18 +164,22 @@ evaluate_main() {  # needs the experts and the mixed runs
   # Solomon R101 and RC101 with 25 vehicles (deterministic travel).
   local solomon=${SOLOMON:-../shared/data/solomon}
   if [ -f "$solomon/R101.txt" ]; then
-    jaxvrp evaluate "${runs[@]}" --label "${labels[@]}" --expert "$RUNS/expert-mixed" \
+    jaxvrp evaluate "${runs[@]}" --label "${labels[@]}" --expert "$mixed" \
       --file "$solomon/R101.txt" "$solomon/RC101.txt" --vehicles 25 --views 24:100 24:20 \
       --hindsight 5 --rolling-horizon 0.05 --rolling-k2 20 --workers 2 --out "$OUT/solomon"
   fi
+}
+
+evaluate_scale_up() {
+  local mixed=${EXPERT_MIXED:-$RUNS/expert-mixed} macopo=${MACOPO_MIXED:-$RUNS/macopo-mixed-k2}
   # The scale-up: the mixed-size PO policy (k2 = 20) and FO expert at N = 200, 500, 1,000.
-  jaxvrp evaluate "$RUNS/macopo-mixed-k2" --label macopo-mixed --expert "$RUNS/expert-mixed" \
+  jaxvrp evaluate "$macopo" --label macopo-mixed --expert "$mixed" \
     --sizes 200 500 --vehicles 40 100 --views 24:20 9:20 --instances 100 --hindsight 5 10 \
     --workers 2 --out "$OUT/scale-up"
-  jaxvrp evaluate "$RUNS/macopo-mixed-k2" --label macopo-mixed --expert "$RUNS/expert-mixed" \
+  jaxvrp evaluate "$macopo" --label macopo-mixed --expert "$mixed" \
     --sizes 1000 --vehicles 200 --views 24:20 9:20 --instances 100 --out "$OUT/scale-up-1000"
   # The FO expert against the rules with its full view (k1 = M-1, k2 = N), same instances.
-  jaxvrp evaluate "$RUNS/expert-mixed" --label fo-mixed --expert "$RUNS/expert-mixed" \
+  jaxvrp evaluate "$mixed" --label fo-mixed --expert "$mixed" \
     --sizes 200 500 1000 --vehicles 40 100 200 --views 999:1000 --instances 100 \
     --out "$OUT/scale-up-fo"
 }
@@ -193,7 +215,7 @@ evaluate_pairs() {  # needs the pairs; evaluate-pairs [m5|n100]
       jaxvrp evaluate "${runs[@]}" --label "${labels[@]}" --expert "$m5" --sizes 50 --vehicles 5 \
         --views 4:20 4:50 --instances 1000 --out "$OUT/pairs-m5"
     else
-      jaxvrp evaluate "${runs[@]}" --label "${labels[@]}" --expert "$RUNS/expert-n100" \
+      jaxvrp evaluate "${runs[@]}" --label "${labels[@]}" --expert "${EXPERT_N100:-$RUNS/expert-n100-ft}" \
         --sizes 100 --vehicles 10 --views 9:20 9:100 --instances 1000 \
         --out "$OUT/pairs-n100"
     fi
@@ -222,6 +244,7 @@ evaluate_transformer() {
 case "${1:-}" in
   widths) widths ;;
   experts) experts ;;
+  finetune) finetune ;;
   mixed) mixed ;;
   mixed1k) mixed1k ;;
   transformer) transformer ;;
@@ -229,16 +252,18 @@ case "${1:-}" in
   ablation) ablation ;;
   evaluate) evaluate_main; evaluate_mixed1k; evaluate_pairs; evaluate_ablation; evaluate_transformer ;;
   evaluate-main) evaluate_main ;;
+  evaluate-settings) evaluate_settings ;;
+  evaluate-scale-up) evaluate_scale_up ;;
   evaluate-mixed1k) evaluate_mixed1k ;;
   evaluate-pairs) shift; evaluate_pairs "$@" ;;
   evaluate-ablation) evaluate_ablation ;;
   evaluate-transformer) evaluate_transformer ;;
   all)
-    widths; experts; mixed; mixed1k; transformer; pairs; ablation
+    widths; experts; finetune; mixed; mixed1k; transformer; pairs; ablation
     evaluate_main; evaluate_mixed1k; evaluate_pairs; evaluate_ablation; evaluate_transformer
     ;;
   *)
-    echo "usage: $0 widths|experts|mixed|mixed1k|transformer|pairs|ablation|evaluate[-main|-mixed1k|-pairs|-ablation|-transformer]|all" >&2
+    echo "usage: $0 widths|experts|finetune|mixed|mixed1k|transformer|pairs|ablation|evaluate[-main|-settings|-scale-up|-mixed1k|-pairs|-ablation|-transformer]|all" >&2
     exit 2
     ;;
 esac
