@@ -111,6 +111,8 @@ def main(argv=None) -> int:
                    help="more sweep folders with the rolling horizon on the same instances "
                    "(other time limits), each added as a row")  # fmt: skip
     args = p.parse_args(argv)
+    if args.expert is not None and len(args.expert.split(":")) != 2:
+        p.error(f"--expert must be NAME:LABEL (a shipped policy, its label), got {args.expert!r}")
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "lookahead.json"
     results = json.loads(path.read_text()) if path.exists() else {"rows": []}
