@@ -12,16 +12,21 @@
 #   bash benchmarks/scale_study.sh pairs [m5|n100]  # MACOPO / MAPG at k2 = 20, three seeds, two settings
 #   bash benchmarks/scale_study.sh ablation     # MACOPO with beta1 held against the cross-entropy
 #   bash benchmarks/scale_study.sh evaluate     # the study's sweeps (benchmarks/RESULTS.md); or
-#     evaluate-main (experts and mixed runs: evaluate-settings, then evaluate-scale-up), evaluate-mixed1k, evaluate-pairs [m5|n100],
-#     evaluate-ablation, evaluate-transformer alone
+#     evaluate-main (experts and mixed runs: evaluate-settings, then evaluate-scale-up),
+#     evaluate-mixed1k, evaluate-pairs [m5|n100], evaluate-ablation, evaluate-transformer alone
 #   bash benchmarks/scale_study.sh all          # every part, in this order
 #
 # RUNS (default runs/scale) holds the run directories; EXPERT_M5, EXPERT_N100, EXPERT_MIXED
-# and MACOPO_MIXED name other ones (a directory or a shipped name) for the parts that read them. On a 2-core CPU every run uses the
-# two host devices (--num-devices 2); wall times are in each run's metrics.jsonl.
+# and MACOPO_MIXED name other ones (a directory or a shipped name) for the parts that read
+# them. On a 2-core CPU every run uses the two host devices (--num-devices 2); wall times
+# are in each run's metrics.jsonl.
 set -euo pipefail
 RUNS=${RUNS:-runs/scale}
 mkdir -p "$RUNS"
+M5=${EXPERT_M5:-$RUNS/expert-m5-d64}
+N100=${EXPERT_N100:-$RUNS/expert-n100-ft}
+MIXED_EXPERT=${EXPERT_MIXED:-$RUNS/expert-mixed}
+MIXED_MACOPO=${MACOPO_MIXED:-$RUNS/macopo-mixed-k2}
 
 train() {  # train OUT ARGS...: a new run, or the one in OUT continued (the cpu preset)
   local out=$1
@@ -110,11 +115,11 @@ pairs() {  # MACOPO against MAPG at k2 = 20 (k1 = M-1) where the view costs the 
   [ ${#settings[@]} -eq 0 ] && settings=(m5 n100)
   for setting in "${settings[@]}"; do
     if [ "$setting" = m5 ]; then
-      env=(--env.num-customers 50 --env.num-vehicles 5 --k1-range 4 4); expert="${EXPERT_M5:-$RUNS/expert-m5-d64}"
+      env=(--env.num-customers 50 --env.num-vehicles 5 --k1-range 4 4); expert="$M5"
       iterations=400
     else
       env=(--env.num-customers 100 --env.num-vehicles 10 --k1-range 9 9)
-      expert="${EXPERT_N100:-$RUNS/expert-n100-ft}"
+      expert="$N100"
       iterations=200
     fi
     for seed in 1 2 3; do
@@ -128,7 +133,7 @@ pairs() {  # MACOPO against MAPG at k2 = 20 (k1 = M-1) where the view costs the 
 
 ablation() {  # the literal eq. 19: beta1 held against H(mu~ || pi) instead of KL
   for seed in 1 2 3; do
-    train "$RUNS/macopo-ce-m5-k20-s$seed" --stage macopo --expert "${EXPERT_M5:-$RUNS/expert-m5-d64}" \
+    train "$RUNS/macopo-ce-m5-k20-s$seed" --stage macopo --expert "$M5" \
       --env.num-customers 50 --env.num-vehicles 5 --k1-range 4 4 --k2-range 20 20 \
       --divergence cross_entropy --seed "$seed" --iterations 400
   done
@@ -142,9 +147,8 @@ evaluate_main() {  # needs the experts and the mixed runs
 }
 
 evaluate_settings() {  # the four settings, the rolling horizon beside, Solomon
-  local m5=${EXPERT_M5:-$RUNS/expert-m5-d64} n100=${EXPERT_N100:-$RUNS/expert-n100-ft}
-  local mixed=${EXPERT_MIXED:-$RUNS/expert-mixed} macopo=${MACOPO_MIXED:-$RUNS/macopo-mixed-k2}
-  local runs=(cpu-expert "$m5" "$n100" "$mixed" "$macopo")
+  local mixed=$MIXED_EXPERT macopo=$MIXED_MACOPO
+  local runs=(cpu-expert "$M5" "$N100" "$mixed" "$macopo")
   local labels=(fo-n50-m10 fo-n50-m5 fo-n100-m10 fo-mixed macopo-mixed)
   local common=(--label "${labels[@]}" --expert "$mixed" --views 99:100 99:20 --workers 2)
   # Every policy at the four settings, 1,000 fixed instances: the full view and k2 = 20.
@@ -171,7 +175,7 @@ evaluate_settings() {  # the four settings, the rolling horizon beside, Solomon
 }
 
 evaluate_scale_up() {
-  local mixed=${EXPERT_MIXED:-$RUNS/expert-mixed} macopo=${MACOPO_MIXED:-$RUNS/macopo-mixed-k2}
+  local mixed=$MIXED_EXPERT macopo=$MIXED_MACOPO
   # The scale-up: the mixed-size PO policy (k2 = 20) and FO expert at N = 200, 500, 1,000.
   jaxvrp evaluate "$macopo" --label macopo-mixed --expert "$mixed" \
     --sizes 200 500 --vehicles 40 100 --views 24:20 9:20 --instances 100 --hindsight 5 10 \
@@ -202,7 +206,6 @@ evaluate_mixed1k() {  # needs the mixed1k runs; the shipped policies play with t
 evaluate_pairs() {  # needs the pairs; evaluate-pairs [m5|n100]
   local settings=("$@")
   [ ${#settings[@]} -eq 0 ] && settings=(m5 n100)
-  local m5=${EXPERT_M5:-$RUNS/expert-m5-d64}
   # MACOPO against MAPG at k2 = 20, three seeds each, on the setting's 1,000 instances.
   for setting in "${settings[@]}"; do
     local runs=()
@@ -212,10 +215,10 @@ evaluate_pairs() {  # needs the pairs; evaluate-pairs [m5|n100]
     local labels=()
     for r in "${runs[@]}"; do labels+=("$(basename "$r")"); done
     if [ "$setting" = m5 ]; then
-      jaxvrp evaluate "${runs[@]}" --label "${labels[@]}" --expert "$m5" --sizes 50 --vehicles 5 \
+      jaxvrp evaluate "${runs[@]}" --label "${labels[@]}" --expert "$M5" --sizes 50 --vehicles 5 \
         --views 4:20 4:50 --instances 1000 --out "$OUT/pairs-m5"
     else
-      jaxvrp evaluate "${runs[@]}" --label "${labels[@]}" --expert "${EXPERT_N100:-$RUNS/expert-n100-ft}" \
+      jaxvrp evaluate "${runs[@]}" --label "${labels[@]}" --expert "$N100" \
         --sizes 100 --vehicles 10 --views 9:20 9:100 --instances 1000 \
         --out "$OUT/pairs-n100"
     fi
@@ -228,7 +231,7 @@ evaluate_ablation() {  # the cross-entropy runs beside today's MACOPO, the same 
     runs+=("$RUNS/macopo-ce-m5-k20-s$seed" "$RUNS/macopo-m5-k20-s$seed")
   done
   for r in "${runs[@]}"; do labels+=("$(basename "$r")"); done
-  jaxvrp evaluate "${runs[@]}" --label "${labels[@]}" --expert "${EXPERT_M5:-$RUNS/expert-m5-d64}" \
+  jaxvrp evaluate "${runs[@]}" --label "${labels[@]}" --expert "$M5" \
     --sizes 50 --vehicles 5 --views 4:20 4:50 --instances 1000 --out "$OUT/ablation-m5"
 }
 
