@@ -1,5 +1,9 @@
 site_name: jaxvrp
 site_description: Multi-vehicle routing with time windows under restricted observability, in JAX.
+site_url: https://jaxvrp.github.io/jaxvrp/
+repo_url: https://github.com/jaxvrp/jaxvrp
+repo_name: jaxvrp/jaxvrp
+edit_uri: ""
 docs_dir: docs
 site_dir: site
 strict: true

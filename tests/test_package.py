@@ -47,3 +47,31 @@ def test_one_version_and_the_type_marker():
     if pyproject.exists():  # a source tree (or an editable install)
         assert jaxvrp.__version__ == tomllib.loads(pyproject.read_text())["project"]["version"]
     assert (root / "py.typed").is_file()
+
+
+@pytest.mark.parametrize("module_name", PUBLIC_MODULES)
+def test_the_lazy_names_are_exactly_all_and_load_on_first_use(module_name):
+    # each package lists its public names once as TYPE_CHECKING imports (jaxvrp._lazy):
+    # the lazily loaded names and __all__ must agree, and each name resolves
+    from jaxvrp._lazy import _exports
+
+    module = importlib.import_module(module_name)
+    assert set(_exports(module.__file__)) == set(module.__all__)
+    assert set(module.__all__) <= set(dir(module))
+    with pytest.raises(AttributeError, match="has no attribute 'no_such_name'"):
+        module.no_such_name  # noqa: B018
+
+
+def test_the_project_addresses_agree():
+    import tomllib
+
+    root = Path(jaxvrp.__file__).resolve().parent.parent
+    if not (root / "pyproject.toml").exists():
+        pytest.skip("not a source tree")
+    urls = tomllib.loads((root / "pyproject.toml").read_text())["project"]["urls"]
+    mkdocs = (root / "mkdocs.yml").read_text()
+    citation = (root / "CITATION.cff").read_text()
+    assert f"repo_url: {urls['Repository']}\n" in mkdocs
+    assert f"site_url: {urls['Documentation']}\n" in mkdocs
+    assert f'repository-code: "{urls["Repository"]}"' in citation
+    assert f'url: "{urls["Documentation"]}"' in citation

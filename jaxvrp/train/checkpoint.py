@@ -1,7 +1,8 @@
 """Run directories: the config beside the run, orbax checkpoints of the training state,
-and `load_policy` (SPEC section 7).
+and `load_policy` (part of the stable public API).
 
 A run directory holds:
+
 - `config.json`: the `TrainConfig` (its model variant resolved), written when the run
   starts (and again only when a resume extends `iterations`);
 - `run.json`: package versions, git revision, host, the expert's directory and the
@@ -30,6 +31,7 @@ import jax
 
 from jaxvrp.env.config import EnvConfig
 from jaxvrp.policy.model import PolicyModel
+from jaxvrp.shipped import POLICIES, shipped_policies
 from jaxvrp.train.config import TrainConfig
 from jaxvrp.train.stages import Stage, TrainState
 
@@ -40,15 +42,8 @@ CHECKPOINTS = "checkpoints"
 DAMAGED = "damaged-checkpoints"  # checkpoints a resume could not read, set aside
 LOCK_FILE = ".lock"  # held (flock) by the process training into the directory
 # Policies that ship with the package: run directories (config.json + the final
-# checkpoint) under jaxvrp/policies/, loaded by name.
-SHIPPED = Path(__file__).resolve().parent.parent / "policies"
-
-
-def shipped_policies() -> list[str]:
-    """Names of the policies that ship with jaxvrp (`load_policy(name)`)."""
-    if not SHIPPED.is_dir():
-        return []
-    return sorted(p.name for p in SHIPPED.iterdir() if (p / CONFIG_FILE).is_file())
+# checkpoint) under jaxvrp/policies/, loaded by name (listed by jaxvrp.shipped, no JAX).
+SHIPPED = POLICIES
 
 
 def read_config(run_dir: str | os.PathLike) -> TrainConfig:
@@ -337,8 +332,8 @@ def load_run(run_dir_or_name: str | os.PathLike) -> LoadedRun:
 
 def load_policy(run_dir_or_name: str | os.PathLike):
     """(env_config, params, apply) of the latest complete checkpoint of a run directory
-    of any stage, or of a policy that ships with jaxvrp by name (`shipped_policies()`;
-    SPEC section 7). `env_config` is the `EnvConfig` the policy was
+    of any stage, or of a policy that ships with jaxvrp by name (`shipped_policies()`).
+    `env_config` is the `EnvConfig` the policy was
     trained for (its buffers K1, K2 those of the trained k), `apply(params,
     observation) -> (logits [1+K2], value [])` the pure single-observation contract.
     Unpickles nothing; a missing, partial or incompatible directory raises

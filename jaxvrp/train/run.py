@@ -64,6 +64,22 @@ class Trainer:
         with the state donated (`Stage.jit_chunk`)."""
         return self.stage.jit_chunk(donate=True)
 
+    def train_fn(self) -> Callable[[jax.Array], tuple[TrainState, dict[str, jax.Array]]]:
+        """The whole run as one pure function, `train(key) -> (state, metrics)`: the state
+        from `key` (`Stage.init`, as `init_state` does from `config.seed`), then
+        `config.iterations` iterations of the same body the chunks run
+        (`Stage.run_chunk`), in one `lax.scan`; metrics [iterations, ...]. No files, no
+        progress: jit it, or vmap it over keys to train several seeds in one program."""
+        _check_one_device(self.config)
+        stage, iterations = self.stage, self.config.iterations
+        init_params = self.expert_params if self.config.init_from_expert else self.init_params
+        expert = self.expert_params if self.config.stage == "macopo" else None
+
+        def train(key: jax.Array) -> tuple[TrainState, dict[str, jax.Array]]:
+            return stage.run_chunk(stage.init(key, init_params), expert, iterations)
+
+        return train
+
     def schedule(self, start: int) -> list[int]:
         """Chunk lengths from iteration `start` to the end, on multiples of
         `chunk_iterations` (the same boundaries whatever the start)."""
@@ -299,6 +315,29 @@ def make_train(config: TrainConfig, expert_dir: str | os.PathLike | None = None)
     return dataclasses.replace(
         trainer, init_params=start.params, init_dir=start.path, init_iteration=iteration
     )
+
+
+def make_train_fn(
+    config: TrainConfig, expert_dir: str | os.PathLike | None = None
+) -> Callable[[jax.Array], tuple[TrainState, dict[str, jax.Array]]]:
+    """Training as one pure function, in the PureJaxRL form: `train = make_train_fn(config)`,
+    then `jax.jit(train)(key) -> (train_state, metrics)`, metrics a dict of arrays
+    [iterations]; `jax.jit(jax.vmap(train))(keys)` trains one run per key in one
+    compiled program (a leading seed axis on everything). Nothing is written, logged or
+    checkpointed (`make_train(config).run(dir)` does that, in chunks of the same
+    iteration body). `train(jax.random.key(config.seed))` plays the run that
+    `Trainer.run` plays; checks and the expert (`expert_dir`) as `make_train`;
+    `config.num_devices` must be 1."""
+    _check_one_device(config)
+    return make_train(config, expert_dir).train_fn()
+
+
+def _check_one_device(config: TrainConfig) -> None:
+    if config.num_devices != 1:
+        raise ValueError(
+            f"num_devices must be 1 for the pure train function (got {config.num_devices}): "
+            "vmap it over seeds, or use Trainer.run to split one run's episodes over devices"
+        )
 
 
 def same_parameters(a: ModelConfig, b: ModelConfig) -> bool:
