@@ -471,3 +471,108 @@ def test_sweep_with_lookahead_labels_it_and_runs_it_in_chunks_as_one_batch():
     np.testing.assert_array_equal(
         result.rewards[("s", "earliest_due_feasible + lookahead", 2, 8)], whole["reward"]
     )
+
+
+# ------------------------------------------------------------------ reports
+
+
+@pytest.fixture(scope="module")
+def file_sweep_result(tmp_path_factory):
+    """The tiny Solomon file (3 customers, 2 vehicles: one instance) swept with the
+    expert itself among the runs: every row a single instance, the full view (1, 3) on
+    both axes of the grid (k2 in 1, 3)."""
+    from test_instance_files import SOLOMON
+
+    from jaxvrp.eval import k_sweep
+
+    path = tmp_path_factory.mktemp("files") / "tiny.txt"
+    path.write_text(SOLOMON)
+    runs = ["cpu-expert", "cpu-macopo-k20"]  # the first's default expert: itself
+    return k_sweep(
+        runs, files=(str(path),), vehicles=(2,), k2=(1, 3), baselines=False, progress=False
+    )
+
+
+def test_a_single_instance_has_no_confidence_interval_in_the_tables(file_sweep_result, tmp_path):
+    from jaxvrp.eval.report import markdown_table, summary_table, write_sweep
+
+    rows = file_sweep_result.rows
+    assert {(r["instances"], r["ci95"]) for r in rows} == {(1, 0.0)}  # JSON / CSV: 0 kept
+    for table in (markdown_table(rows), summary_table(rows)):
+        assert "+-" not in table and "| n/a |" in table
+    paths = write_sweep(file_sweep_result, tmp_path, {"files": ["tiny.txt"]})
+    assert "| n/a |" in (tmp_path / "sweep.md").read_text()
+    csv_rows = (tmp_path / "sweep.csv").read_text().splitlines()
+    assert csv_rows[0].endswith(",instances") and csv_rows[1].endswith(",1")
+    # the plots take the empty bands
+    assert {p.name for p in paths} >= {"fig4_k1_tiny.png", "fig5_k2_tiny.png", "tv_tiny.png"}
+    # several instances: the half-width
+    row = {**rows[0], "instances": 12, "ci95": 0.25}
+    assert "| +-0.25 |" in markdown_table([row])
+
+
+def test_the_full_view_is_run_once_and_listed_once(file_sweep_result, small_sweep):
+    from jaxvrp.eval.report import markdown_table
+
+    # A file: the view (M-1, N) = (1, 3) is on both axes; generated: (2, 8).
+    for result, name, full, views in (
+        (file_sweep_result, "cpu-macopo-k20", (1, 3), 2),
+        (small_sweep[2], "macopo", (2, 8), 3),
+    ):
+        set_name = result.rows[0]["set"]
+        at_full = [r for r in result.rows if r["method"] == name and (r["k1"], r["k2"]) == full]
+        assert {r["axis"] for r in at_full} == {"k1", "k2"}  # each plot has the point
+        assert at_full[0]["mean"] == at_full[1]["mean"]
+        (timing,) = [t for t in result.timings if t["method"] == name]
+        assert timing["views_run"] == views  # evaluated once
+        table = markdown_table(result.rows)
+        assert table.count(f"| {set_name} | {name} | {full[0]} | {full[1]} |") == 1
+        distinct = {(r["method"], r["k1"], r["k2"]) for r in result.rows}
+        assert len(table.splitlines()) == 2 + len(distinct) < 2 + len(result.rows)
+
+
+def test_a_run_that_is_the_expert_is_listed_once_as_the_expert(file_sweep_result):
+    from jaxvrp.eval.config import SweepConfig
+    from jaxvrp.eval.protocol import _plan
+    from jaxvrp.eval.runs import same_run
+    from jaxvrp.train.checkpoint import run_path
+
+    # the expert run at the full view (M-1, N) = (1, 3) is the FO expert's row alone;
+    # at its other views (the expert with a restricted view) it keeps its name, and it
+    # has no TV distance to itself
+    rows = file_sweep_result.rows
+    assert {r["method"] for r in rows} == {EXPERT, "cpu-expert", "cpu-macopo-k20"}
+    (expert,) = [r for r in rows if r["method"] == EXPERT]
+    assert "tv_mean" not in expert and expert["axis"] == "full"
+    own = [r for r in rows if r["method"] == "cpu-expert"]
+    assert {(r["k1"], r["k2"]) for r in own} == {(1, 1)}
+    assert all("tv_mean" not in r for r in own)
+    assert all("tv_mean" in r for r in rows if r["method"] == "cpu-macopo-k20")
+    # by name or by directory, with its label
+    assert same_run(str(run_path("cpu-expert")), "cpu-expert")
+    assert not same_run("cpu-macopo-k20", "cpu-expert")
+    config = SweepConfig(labels=("mine", "expert run"), expert="cpu-expert")
+    plan = _plan(["cpu-macopo-k20", str(run_path("cpu-expert"))], config, None)
+    assert plan.labels == ("mine", "expert run") and plan.is_expert == (False, True)
+    only = _plan(["cpu-expert"], SweepConfig(), None)
+    assert (only.is_expert, only.expert, only.first) == ((True,), "cpu-expert", "cpu-expert")
+
+
+def test_summary_table_has_a_line_per_set_and_method(small_sweep, file_sweep_result):
+    from jaxvrp.eval.report import summary_table
+
+    rows = small_sweep[2].rows
+    lines = summary_table(rows).splitlines()
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    assert len(lines) == 2 + len(methods) == 8  # expert, two runs, three heuristics
+    assert "lowest at another view" in lines[0] and "hindsight" not in lines[0]
+    (line,) = [ln for ln in lines if ln.startswith("| small | macopo |")]
+    full = _row(small_sweep[2], "macopo", 2, 8)
+    low = min((r for r in rows if r["method"] == "macopo"), key=lambda r: r["mean"])
+    assert line.startswith(f"| small | macopo | 2 | 8 | {full['mean']:.2f} | +-")
+    assert f"| {full['ratio_to_expert']:.3f} |" in line
+    assert line.endswith(f"| {low['mean']:.2f} at ({low['k1']}, {low['k2']}) |")
+    (line,) = [ln for ln in lines if ln.startswith(f"| small | {EXPERT} |")]
+    assert line.endswith("| 1.000 |  |")  # one view: no other
+    lines = summary_table(file_sweep_result.rows).splitlines()
+    assert len(lines) == 5 and all("| n/a |" in ln for ln in lines[2:])

@@ -24,7 +24,7 @@ if TYPE_CHECKING:  # the public names, each imported on first use (jaxvrp._lazy)
     from jaxvrp.eval.grid import View, fixed_instances, k_grid
     from jaxvrp.eval.lookahead import LookaheadPolicy, lookahead_label, make_lookahead_policy
     from jaxvrp.eval.protocol import file_sweep, k_sweep
-    from jaxvrp.eval.report import markdown_table, plot_sweep, write_sweep
+    from jaxvrp.eval.report import markdown_table, plot_sweep, summary_table, write_sweep
     from jaxvrp.eval.results import EXPERT, HINDSIGHT, ROLLING, SweepResult
     from jaxvrp.eval.runs import LoadedPolicy, default_expert, load_for
     from jaxvrp.eval.stats import mean_ci
@@ -57,6 +57,7 @@ __all__ = [
     "mean_ci",
     "node_probabilities",
     "plot_sweep",
+    "summary_table",
     "sweep_instances",
     "tv_distance",
     "write_sweep",

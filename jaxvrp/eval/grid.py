@@ -1,8 +1,12 @@
-"""The k-grid of the sweep (SPEC section 6) and its fixed instance sets.
+"""The k-grid of the sweep (every run at views from narrow to full) and its fixed
+instance sets.
 
 Grid (`k_grid`): k1 in 1..M-1 with k2 = N (axis "k1", the paper's Fig. 4), and k2 in a
-grid up to N with k1 = M-1 (axis "k2", Fig. 5). The FO expert and the hindsight
-reference do not depend on k and are evaluated once per problem size (axis "full").
+grid up to N with k1 = M-1 (axis "k2", Fig. 5). The full view (M-1, N) is on both axes
+(when the k2 grid reaches N, as the default one does): `sweep_instances` evaluates it
+once per method and gives it a row on each axis, the tables list it once. The FO expert
+and the hindsight reference do not depend on k and are evaluated once per problem size
+(axis "full").
 Every method and every view runs on the same instances (`fixed_instances`: common random
 numbers, since the travel speeds and reveal times are part of an `Instance`, drawn once
 from the set's seed).
@@ -39,7 +43,8 @@ def default_k2_values(num_customers: int) -> list[int]:
 
 def k_grid(config: EnvConfig, k2_values: Sequence[int] | None = None) -> list[View]:
     """The sweep's views for `config`: k1 = 1..M-1 at k2 = N, then `k2_values` (default
-    `default_k2_values(N)`) at k1 = M-1. A k2 outside 1..N raises `ValueError`."""
+    `default_k2_values(N)`) at k1 = M-1, so (M-1, N) is on both axes when `k2_values`
+    holds N. A k2 outside 1..N raises `ValueError`."""
     m, n = config.num_vehicles, config.num_customers
     k2_values = default_k2_values(n) if k2_values is None else sorted(set(k2_values))
     bad = [k for k in k2_values if not (isinstance(k, (int, np.integer)) and 1 <= k <= n)]

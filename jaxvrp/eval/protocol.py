@@ -1,5 +1,5 @@
-"""The full protocol of SPEC section 6: `k_sweep` of trained runs over generated sets (one
-per problem size) or instance files (one set per file), every set swept by
+"""The whole evaluation protocol: `k_sweep` of trained runs over generated sets (one per
+problem size) or instance files (one set per file), every set swept by
 `jaxvrp.eval.sweep.sweep_instances` with the FO expert, the baselines and, when asked
 for, the hindsight reference and the rolling-horizon baseline. Every setting is a field
 of `SweepConfig`.
@@ -21,7 +21,7 @@ from jaxvrp.env.types import Instance
 from jaxvrp.eval.config import SweepConfig
 from jaxvrp.eval.grid import View, chosen_views, fixed_instances, k_grid
 from jaxvrp.eval.results import EXPERT, HINDSIGHT, SweepResult, merge_results, set_tag
-from jaxvrp.eval.runs import default_expert, load_for
+from jaxvrp.eval.runs import default_expert, load_for, same_run
 from jaxvrp.eval.sweep import sweep_instances
 from jaxvrp.train.checkpoint import read_config, run_path
 
@@ -30,9 +30,11 @@ from jaxvrp.train.checkpoint import read_config, run_path
 class _Plan:
     """The runs of one sweep with their labels and expert resolved, and its settings."""
 
+    first: str  # the first run as given: its training distribution makes the sets
     runs: tuple[str, ...]
     labels: tuple[str, ...]
     expert: str | None
+    is_expert: tuple[bool, ...]  # per run: it is the expert itself (`same_run`)
     config: SweepConfig
     cache_dir: Path | None
 
@@ -55,8 +57,15 @@ def _plan(runs: Sequence[str | os.PathLike], config: SweepConfig, cache_dir) -> 
         raise ValueError(
             f"{expert} is a stage {read_config(run_path(expert)).stage!r} run, not an FO expert"
         )
+    is_expert = tuple(expert is not None and same_run(r, expert) for r in runs)
     return _Plan(
-        runs, tuple(labels), expert, config, None if cache_dir is None else Path(cache_dir)
+        runs[0],
+        runs,
+        tuple(labels),
+        expert,
+        is_expert,
+        config,
+        None if cache_dir is None else Path(cache_dir),
     )
 
 
@@ -88,7 +97,10 @@ def sweep_set(
         set_sizes, pad_tag = (n, m), f"_buf{n_buf}-{m_buf}"
         config = dataclasses.replace(config, num_customers=n_buf, num_vehicles=m_buf)
         instances = jax.vmap(lambda i: pad_instance(i, n_buf, m_buf))(instances)
-    loaded = [load_for(r, config, lab) for r, lab in zip(plan.runs, plan.labels, strict=True)]
+    loaded = [
+        dataclasses.replace(load_for(r, config, lab), is_expert=same)
+        for r, lab, same in zip(plan.runs, plan.labels, plan.is_expert, strict=True)
+    ]
     ref = None if plan.expert is None else load_for(plan.expert, config, EXPERT)
     hs, timings = None, []
     num = int(instances.ready.shape[0])
@@ -168,22 +180,26 @@ def k_sweep(
     `default_expert` of the first run; it must be a stage-1 run), the heuristics unless
     `baselines` is False, with `hindsight` the PyVRP reference and with
     `rolling_horizon` the rolling-horizon baseline, both kept in (and reused from)
-    `cache_dir` when given. A run trained on mixed sizes is swept at the fixed sizes
-    asked for. The results do not depend on `num_devices` or `buffers`
-    (`sweep_instances`)."""
+    `cache_dir` when given. A run that is the expert itself (the same directory or
+    shipped policy once resolved, `same_run`; e.g. `k_sweep(["cpu-expert"])`, whose
+    default expert is itself) is listed once at the full view, as the FO expert (method
+    `EXPERT`), and by its own name or label at the other views (the expert playing with
+    a restricted view), with no TV distance to itself.
+    A run trained on mixed sizes is swept at the fixed sizes asked for. The results do
+    not depend on `num_devices` or `buffers` (`sweep_instances`)."""
     config = dataclasses.replace(config or SweepConfig(), **fields)
     plan = _plan(runs, config, cache_dir)
     results = []
     if config.files is not None:
-        from jaxvrp.env.instance_files import read_instance
+        from jaxvrp.env.instance_files import file_fleet, read_instance
 
         names = [Path(p).stem for p in config.files]
         if len(set(names)) != len(names):
             raise ValueError(
                 f"files must have distinct names (their sets are named by them); got {names}"
             )
-        fleet = config.fleet(0, 10)
         for path, name in zip(config.files, names, strict=True):
+            fleet = config.fleet(0, file_fleet(path) or FILE_FLEET)
             cfg, instance = read_instance(
                 path, fleet, config.speed_std, jax.random.key(config.seed)
             )
@@ -191,7 +207,7 @@ def k_sweep(
             grid = _grid(config, cfg, path)
             results.append(sweep_set(plan, name, cfg, instances, grid, config.hindsight_time(0)))
         return merge_results(results)
-    base = env_config if env_config is not None else read_config(run_path(plan.runs[0])).env
+    base = env_config if env_config is not None else read_config(run_path(plan.first)).env
     for i, size in enumerate(config.sizes):
         cfg = base.at_size(size, config.fleet(i, base.num_vehicles))
         grid = _grid(config, cfg, f"N = {size}")
@@ -199,6 +215,10 @@ def k_sweep(
         name = f"N={size}, M={cfg.num_vehicles}"
         results.append(sweep_set(plan, name, cfg, instances, grid, config.hindsight_time(i)))
     return merge_results(results)
+
+
+# The fleet of a file that states none (and `vehicles` is not given).
+FILE_FLEET = 10
 
 
 def file_sweep(
@@ -211,6 +231,7 @@ def file_sweep(
 ) -> SweepResult:
     """`k_sweep` on instance files (Solomon or VRPLIB): `k_sweep(runs, config,
     files=paths, ...)`. Each file is one set of a single instance with `vehicles`
-    vehicles (default 10; speeds drawn from `seed` when `speed_std` > 0); `k2` values
-    above a file's N are left out for it, and `views` are clipped per file."""
+    vehicles (default: the fleet the file states, else `FILE_FLEET` = 10; speeds drawn
+    from `seed` when `speed_std` > 0); `k2` values above a file's N are left out for it,
+    and `views` are clipped per file."""
     return k_sweep(runs, config, cache_dir=cache_dir, files=tuple(paths), **fields)

@@ -1,6 +1,13 @@
 """A sweep's outputs: JSON (rows, timings, settings), CSV, a Markdown table and plots in
 the form of the paper's Figs. 4 and 5 (reward against k1 and against k2, 95% confidence
-bands) and of the TV distance against k."""
+bands) and of the TV distance against k, and a short summary (`summary_table`).
+
+The full view (k1 = M-1, k2 = N) lies on both axes of the grid: it is evaluated once per
+method and its rows in sweep.json / sweep.csv name both axes (each plot shows the point),
+but the tables list it once. A row of a single instance (a file's set) has no confidence
+interval: its `ci95` stays 0 in sweep.json / sweep.csv (`instances` gives the sample
+size; the bands of the plots are then empty) and the tables print "n/a".
+"""
 
 from __future__ import annotations
 
@@ -18,6 +25,7 @@ COLUMNS = (
     "set", "N", "M", "method", "kind", "decoding", "axis", "k1", "k2", "mean", "ci95", "served",
     "late",
     "expired", "decisions", "ratio_to_expert", "fraction_of_hindsight", "tv_mean", "tv_max",
+    "instances",
 )  # fmt: skip
 
 
@@ -31,8 +39,29 @@ def method_name(row: dict[str, Any]) -> str:
     return f"{row['method']} [{decoding}]" if "hindsight" in decoding else row["method"]
 
 
+def ci_text(row: dict[str, Any]) -> str:
+    """The row's 95% CI half-width as the tables print it: "+-h", or "n/a" for a mean
+    over fewer than two instances (no interval; its `ci95` is 0)."""
+    if row.get("instances", 2) < 2 or row.get("ci95") is None:
+        return "n/a"
+    return f"+-{row['ci95']:.2f}"
+
+
+def distinct_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """`rows` with each set, method (and decoding) and view once: the full view's row on
+    the k2 axis left out beside its row on the k1 axis (the same evaluation)."""
+    seen, out = set(), []
+    for r in rows:
+        key = (r["set"], r["method"], r.get("decoding"), r["k1"], r["k2"])
+        if key not in seen:
+            seen.add(key)
+            out.append(r)
+    return out
+
+
 def markdown_table(rows: list[dict[str, Any]]) -> str:
-    """One line per row: the reward with its CI, counts, ratios and TV distance."""
+    """One line per set, method and view (`distinct_rows`): the reward with its CI
+    (`ci_text`), counts, ratios and TV distance."""
 
     def num(r, key, fmt):
         return format(r[key], fmt) if key in r else ""
@@ -42,13 +71,51 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
         "| / expert | / hindsight | TV mean | TV max |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in rows:
+    for r in distinct_rows(rows):
         lines.append(
             f"| {r['set']} | {method_name(r)} | {r['k1']} | {r['k2']} | {r['mean']:.2f} "
-            f"| +-{r['ci95']:.2f} | {r['served']:.2f} | {r['late']:.2f} | {r['expired']:.2f} "
+            f"| {ci_text(r)} | {r['served']:.2f} | {r['late']:.2f} | {r['expired']:.2f} "
             f"| {num(r, 'ratio_to_expert', '.3f')} | {num(r, 'fraction_of_hindsight', '.3f')} "
             f"| {num(r, 'tv_mean', '.3f')} | {num(r, 'tv_max', '.3f')} |"
         )
+    return "\n".join(lines)
+
+
+def summary_table(rows: list[dict[str, Any]]) -> str:
+    """A short Markdown summary of a sweep, one line per set and method (the table to
+    read first; `markdown_table` has every view): the method's reward at the full view
+    (k1 = M-1, k2 = N; at its widest view, the largest k2 then k1, where the sweep has
+    no full view) with its 95% CI (`ci_text`), its ratios to the FO expert and (when the
+    sweep has it) to the hindsight reference, and its lowest reward over the other
+    views it ran at, with that view."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in distinct_rows(rows):
+        groups.setdefault((r["set"], method_name(r)), []).append(r)
+    hindsight = any("fraction_of_hindsight" in r for r in rows)
+    head = "| set | method | k1 | k2 | reward | 95% CI | / expert |"
+    rule = "|---|---|---|---|---|---|---|"
+    if hindsight:
+        head, rule = head + " / hindsight |", rule + "---|"
+    lines = [head + " lowest at another view (k1, k2) |", rule + "---|"]
+    for (set_name, name), of_method in groups.items():
+        full = [r for r in of_method if (r["k1"], r["k2"]) == (r["M"] - 1, r["N"])]
+        main = full[0] if full else max(of_method, key=lambda r: (r["k2"], r["k1"]))
+        others = [r for r in of_method if r is not main]
+        low = min(others, key=lambda r: r["mean"]) if others else None
+        cells = [
+            set_name,
+            name,
+            str(main["k1"]),
+            str(main["k2"]),
+            f"{main['mean']:.2f}",
+            ci_text(main),
+            format(main["ratio_to_expert"], ".3f") if "ratio_to_expert" in main else "",
+        ]
+        if hindsight:
+            frac = main.get("fraction_of_hindsight")
+            cells.append("" if frac is None else f"{frac:.3f}")
+        cells.append("" if low is None else f"{low['mean']:.2f} at ({low['k1']}, {low['k2']})")
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -116,9 +183,9 @@ def plot_sweep(rows: list[dict[str, Any]], out_dir: str | os.PathLike) -> list[P
                     continue
                 x = np.array([r[axis] for r in pts])
                 y = np.array([r["mean"] for r in pts])
-                h = np.array([r["ci95"] for r in pts])
+                h = np.array([r.get("ci95") or 0.0 for r in pts])  # no interval: 0
                 kind = pts[0]["kind"]
-                style = "-o" if kind == "policy" else "--"
+                style = "-o" if kind == "policy" else ("--" if len(pts) > 1 else "o")
                 name = method_name(pts[0])
                 line = ax.plot(x, y, style, ms=3, label=name, lw=1.6 if kind == "policy" else 1)
                 ax.fill_between(x, y - h, y + h, color=line[0].get_color(), alpha=0.2)

@@ -1,11 +1,12 @@
 """What a sweep gives: `SweepResult` (rows, per-instance rewards, timings), the summary
 of one method at one view, and the ratios to the FO expert and the hindsight reference.
 
-Per method and view a row holds the mean total reward with its 95% confidence interval,
-the mean served / late / expired counts, the ratio to the FO expert on the same
-instances, the fraction of the hindsight reference when there is one, and for a learned
-PO policy the TV distance to the expert ("mean" over all live decisions of all
-instances, "max" the largest).
+Per method and view a row holds the mean total reward with its 95% confidence interval
+(`ci95`, the half-width; 0 for a single instance, where there is none: `instances` holds
+the sample size and the tables print "n/a"), the mean served / late / expired counts,
+the ratio to the FO expert on the same instances, the fraction of the hindsight
+reference when there is one, and for a learned PO policy the TV distance to the expert
+("mean" over all live decisions of all instances, "max" the largest).
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ def summarise(res: dict[str, np.ndarray]) -> dict[str, float]:
         "late": float(np.mean(res["late"])),
         "expired": float(np.mean(res["expired"])),
         "decisions": float(np.mean(res["decisions"])),
+        "instances": int(np.size(res["reward"])),
     }
     if "tv_sum" in res:
         row["tv_mean"] = float(np.sum(res["tv_sum"]) / max(1, np.sum(res["decisions"])))

@@ -1,5 +1,6 @@
 """Trained runs as the sweep plays them: `load_for` builds a run's policy for another
-problem size, `default_expert` finds the FO expert a run was trained against.
+problem size, `default_expert` finds the FO expert a run was trained against, `same_run`
+tells two names of one run from two runs.
 
 A learned policy evaluated on another problem size (trained on N = 50, evaluated on
 N = 100) or on a file keeps the feature scales it was trained with (lengths divided by
@@ -27,6 +28,7 @@ class LoadedPolicy:
     model: PolicyModel
     params: Any
     stage: str
+    is_expert: bool = False  # the sweep's FO expert itself: no TV distance, no full view
 
 
 def load_for(run: str, config: EnvConfig, label: str | None = None) -> LoadedPolicy:
@@ -46,6 +48,12 @@ def load_for(run: str, config: EnvConfig, label: str | None = None) -> LoadedPol
     )
     model = PolicyModel.create(train_cfg.model, model_env)
     return LoadedPolicy(label or str(run), model, params, train_cfg.stage)
+
+
+def same_run(a: str | Path, b: str | Path) -> bool:
+    """Whether two run directories or shipped names are one run (the same directory once
+    resolved: `run_path`, symbolic links followed)."""
+    return run_path(a).resolve() == run_path(b).resolve()
 
 
 def default_expert(run: str) -> str | None:

@@ -1,6 +1,6 @@
-"""The sweep of one set of instances (SPEC section 6): `sweep_instances` runs every
-method (trained policies, the FO expert, the heuristics, the rolling-horizon baseline)
-at every view on the same instances and summarises each into a row.
+"""The sweep of one set of instances: `sweep_instances` runs every method (trained
+policies, the FO expert, the heuristics, the rolling-horizon baseline) at every view of
+the k-grid on the same instances and summarises each into a row.
 
 k1 and k2 are per-instance data in the state, so one program per method and problem
 size serves the whole grid: it is compiled once (ahead of time, timed apart), kept
@@ -81,7 +81,9 @@ def sweep_instances(
     """The sweep of `policies` (and the expert, the heuristics unless `baselines` is
     False, and a precomputed hindsight result {reward, served, late, expired} [I]) on
     `instances` [I] of `config` at `views` (default `k_grid(config)`). Each method is
-    compiled once for the set; `seed` drives sampling (and the random baseline).
+    compiled once for the set; `seed` drives sampling (and the random baseline). A view
+    (k1, k2) listed twice (the full view on both axes of `k_grid`) is evaluated once per
+    method, with a row for each axis (the tables list it once: `jaxvrp.eval.report`).
 
     `rolling` (a `jaxvrp.eval.rolling.RollingHorizonPolicy`) adds the rolling-horizon
     baseline at `rolling_views` (each re-plan on the episode's own view); its results
@@ -151,13 +153,17 @@ def sweep_instances(
             )
         )
     for p in policies:
-        if expert is None:
+        compare = expert is not None and not p.is_expert  # no TV distance to itself
+        if not compare:
             build, params = model_policy_builder(p.model, "po", greedy), p.params
         else:
             build = compared_policy_builder(p.model, expert.model, greedy)
             params = (p.params, expert.params)
-        program = ("po", p.model, None if expert is None else expert.model)
-        jobs.append((p.label, "policy", program, build, params, views, samples))
+        program = ("po", p.model, expert.model if compare else None)
+        # the expert itself at the full view is the EXPERT row: its other views only
+        own = [v for v in views if (v.k1, v.k2) != (m - 1, n)] if p.is_expert else views
+        if own:
+            jobs.append((p.label, "policy", program, build, params, own, samples))
     if baselines:  # deterministic except `random`, which samples from `seed`
         for name, h in heuristic_policies(cfg).items():
             jobs.append((name, "baseline", name, lambda _, h=h: h, None, views, 1))
@@ -285,6 +291,8 @@ def _lookahead_jobs(env, lookahead, expert, policies, baselines, full_view) -> l
         jobs.append((f"{EXPERT} + lookahead", "lookahead", (*setting, "fo", expert.model), build,
                      expert.params, [full_view], 1))  # fmt: skip
     for p in policies:
+        if p.is_expert and expert is not None:  # the expert's own lookahead is above
+            continue
         jobs.append((f"{p.label} + lookahead", "lookahead", (*setting, "po", p.model),
                      learned(p.model, "po"), p.params, [full_view], 1))  # fmt: skip
     if baselines:
