@@ -38,13 +38,11 @@ jaxvrp evaluate "$RUNS/cpu-macopo-k1" "$RUNS/cpu-mapg-k1" "$RUNS/cpu-macopo-k2" 
 jaxvrp evaluate "$RUNS/cpu-macopo-k1" "$RUNS/cpu-mapg-k1" "$RUNS/cpu-macopo-k2" "$RUNS/cpu-mapg-k2" \
   cpu-macopo-k20 --label macopo-k1 mapg-k1 macopo-k2 mapg-k2 macopo-k2=20 --expert cpu-expert \
   --sizes 50 100 --vehicles 5 --instances 1000 --hindsight 0.3 1.0 --workers 2 --out "$OUT/sweep-m5"
-# Real instances (Solomon R101, RC101: 100 customers, deterministic travel), if present:
-SOLOMON=${SOLOMON:-../shared/data/solomon}
-if [ -f "$SOLOMON/R101.txt" ]; then
-  jaxvrp evaluate "$RUNS/cpu-macopo-k2" "$RUNS/cpu-mapg-k2" --label macopo-k2 mapg-k2 \
-    --expert cpu-expert --file "$SOLOMON/R101.txt" "$SOLOMON/RC101.txt" --vehicles 25 \
-    --k2 10 20 40 100 --hindsight 5 --out "$OUT/solomon"
-fi
+# Real instances (Solomon R101, RC101, shipped with the package: 100 customers, their own
+# fleet of 25, deterministic travel):
+jaxvrp evaluate "$RUNS/cpu-macopo-k2" "$RUNS/cpu-mapg-k2" --label macopo-k2 mapg-k2 \
+  --expert cpu-expert --file R101 RC101 --num-vehicles 25 \
+  --k2 10 20 40 100 --hindsight 5 --out "$OUT/solomon"
 python benchmarks/summarise_reproduction.py "$OUT/sweep/sweep.json" "$OUT/sweep-m5/sweep.json" \
   > "$OUT/summary.md"
 jaxvrp plot "$RUNS/cpu-macopo-k1" "$RUNS/cpu-mapg-k1" --out "$OUT/policy1"

@@ -165,13 +165,10 @@ evaluate_settings() {  # the four settings, the rolling horizon beside, Solomon
       --instances 200 --hindsight 0.3 1.0 --rolling-horizon 0.02 --rolling-k2 20 \
       --out "$OUT/rolling-m$m"
   done
-  # Solomon R101 and RC101 with 25 vehicles (deterministic travel).
-  local solomon=${SOLOMON:-../shared/data/solomon}
-  if [ -f "$solomon/R101.txt" ]; then
-    jaxvrp evaluate "${runs[@]}" --label "${labels[@]}" --expert "$mixed" \
-      --file "$solomon/R101.txt" "$solomon/RC101.txt" --vehicles 25 --views 24:100 24:20 \
-      --hindsight 5 --rolling-horizon 0.05 --rolling-k2 20 --workers 2 --out "$OUT/solomon"
-  fi
+  # Solomon R101 and RC101 (shipped) with 25 vehicles (deterministic travel).
+  jaxvrp evaluate "${runs[@]}" --label "${labels[@]}" --expert "$mixed" \
+    --file R101 RC101 --num-vehicles 25 --views 24:100 24:20 \
+    --hindsight 5 --rolling-horizon 0.05 --rolling-k2 20 --workers 2 --out "$OUT/solomon"
 }
 
 evaluate_scale_up() {

@@ -1,9 +1,11 @@
 """The `jaxvrp` command line: `jaxvrp train ...`, `jaxvrp evaluate ...` and `jaxvrp plot ...`.
 
 Every field of `TrainConfig` is an option (`--learning-rate 3e-4`), and so is every field
-of its `EnvConfig` (`--env.num-customers 20`) and `ModelConfig` (`--model.embed-dim 64`);
-`--help` on each command lists them all. Bad values stop with a one-line message before
-anything is computed.
+of its `EnvConfig` (`--num-customers 20`) and `ModelConfig` (`--model.embed-dim 64`);
+`--help` on each command lists them all, and answers without importing JAX. The problem
+size is spelt the same in every command: `--num-customers N`, `--num-vehicles M` (the
+older `--env.X`, `--sizes` and `--vehicles` are still accepted, unlisted). Bad values stop
+with a one-line message naming the option before anything is computed.
 """
 
 from __future__ import annotations
@@ -18,6 +20,57 @@ from pathlib import Path
 
 # Options handled by name rather than generated from the config fields.
 _SPECIAL = {"stage", "env", "model", "k1_range", "k2_range", "iterations", "seed"}
+# `jaxvrp evaluate` options not named after their SweepConfig field: {field: (the option,
+# older spellings still accepted but not listed)}; and the value names shown in the help.
+_SWEEP_FLAGS = {
+    "sizes": ("--num-customers", "--sizes"),
+    "vehicles": ("--num-vehicles", "--vehicles"),
+    "files": ("--file",),
+    "labels": ("--label",),
+}
+_SWEEP_METAVARS = {"files": "PATH", "expert": "RUN", "labels": "NAME", "hindsight": "SECONDS",
+                   "rolling_horizon": "SECONDS", "lookahead": "S:C", "views": "K1:K2"}  # fmt: skip
+_KINDS = {int: "an integer", float: "a number", str: "a string"}
+
+
+def integer(text: str) -> int:
+    """argparse `type` of an integer option: its error says what was expected."""
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer; got {text!r}") from None
+
+
+def number(text: str) -> float:
+    """argparse `type` of a number option."""
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number; got {text!r}") from None
+
+
+def attribute_docs(cls) -> dict[str, str]:
+    """{field: text} of the `Attributes:` section of `cls`'s (Google-style) docstring,
+    each entry's lines joined: the one source of a config field's help."""
+    lines = (cls.__doc__ or "").splitlines()
+    starts = [i for i, line in enumerate(lines) if line.strip() == "Attributes:"]
+    if not starts:
+        return {}
+    out: dict[str, str] = {}
+    indent, name = None, None
+    for line in lines[starts[0] + 1 :]:
+        if not line.strip():
+            continue
+        depth = len(line) - len(line.lstrip())
+        indent = depth if indent is None else indent
+        if depth < indent:
+            break
+        if depth == indent:
+            name, _, text = line.strip().partition(":")
+            out[name] = text.strip()
+        elif name is not None:
+            out[name] += " " + line.strip()
+    return out
 
 
 def _is_optional(hint) -> bool:
@@ -43,8 +96,12 @@ def _parser_for(hint):
                     return True
                 if text.lower() in ("false", "0", "no"):
                     return False
-                raise ValueError(f"expected true or false, got {text!r}")
-            return kind(text)
+                raise ValueError(f"expected true or false; got {text!r}")
+            try:
+                return kind(text)
+            except ValueError:
+                what = _KINDS.get(kind, kind.__name__) + (" or none" if optional else "")
+                raise ValueError(f"expected {what}; got {text!r}") from None
 
         return convert
 
@@ -77,12 +134,16 @@ def _choices() -> dict[tuple[str, str], tuple[str, ...]]:
     }
 
 
-def _add_fields(parser, cls, prefix: str, presets, skip=()) -> dict[str, tuple[str, object]]:
+def _add_fields(
+    parser, cls, prefix: str, presets, skip=(), hidden_prefix: str | None = None, dest=None
+) -> dict[str, tuple[str, object, str]]:
     """One option per dataclass field, its help the value in each preset (`presets`:
-    {preset name: an instance of `cls`}); returns {dest: (field name, converter)}."""
+    {preset name: an instance of `cls}); returns {dest: (field name, converter, option)}.
+    `hidden_prefix`: the option is also accepted, unlisted, with this prefix (an older
+    spelling); `dest`: the prefix of the parsed names (default: `prefix`'s)."""
     hints = typing.get_type_hints(cls)
     group = parser.add_argument_group(
-        f"{cls.__name__} fields" + (f" ({prefix}*)" if prefix else "")
+        f"{cls.__name__} fields" + (f" (--{prefix}*)" if prefix else "")
     )
     out, allowed = {}, _choices()
     for f in dataclasses.fields(cls):
@@ -93,15 +154,23 @@ def _add_fields(parser, cls, prefix: str, presets, skip=()) -> dict[str, tuple[s
         if choices is not None:  # argparse names the allowed values on a bad one
             kwargs = {"choices": choices, "metavar": "{" + ",".join(choices) + "}"}
         flag = "--" + prefix + f.name.replace("_", "-")
-        dest = (prefix + f.name).replace(".", "__")
+        name = (prefix if dest is None else dest).replace(".", "__") + f.name
         values = {name: getattr(obj, f.name) for name, obj in presets.items()}
         if len(set(map(repr, values.values()))) == 1:
             text = f"default: {next(iter(values.values()))}"
         else:
             text = "default: " + ", ".join(f"{v} ({name})" for name, v in values.items())
-        group.add_argument(flag, dest=dest, default=None, help=text, **kwargs)
-        out[dest] = (f.name, convert)
+        group.add_argument(flag, dest=name, default=None, help=text, **kwargs)
+        if hidden_prefix is not None:
+            old = "--" + hidden_prefix + f.name.replace("_", "-")
+            group.add_argument(old, dest=name, default=None, help=argparse.SUPPRESS, **kwargs)
+        out[name] = (f.name, convert, flag)
     return out
+
+
+def _preset_text(presets, pick) -> str:
+    """'A (cpu), B (paper)': a value of each preset."""
+    return ", ".join(f"{pick(c)} ({name})" for name, c in presets.items())
 
 
 def _train_parser(sub):
@@ -115,21 +184,41 @@ def _train_parser(sub):
         description="Train one stage into a run directory (config, metrics, checkpoints). "
         "Presets give every field; the options below override single fields.",
     )
+    presets = {name: TrainConfig.preset(name) for name in PRESETS}
     p.add_argument("--stage", required=True, choices=STAGES)
-    p.add_argument("--preset", default="cpu", choices=PRESETS, help="default: cpu")
-    p.add_argument("--out", required=True, type=Path, help="run directory")
-    p.add_argument("--expert", type=Path, help="stage-1 run directory (macopo, init_from_expert)")
     p.add_argument(
-        "--iterations", type=int, help="iterations of the stage (cpu: 3000, paper: 250000)"
+        "--preset",
+        default="cpu",
+        choices=PRESETS,
+        help="every field's value (default: cpu); model width "
+        + _preset_text(presets, lambda c: c.model.embed_dim)
+        + " (the shipped cpu-* policies are width 32: benchmarks/reproduce.sh's overrides)",
     )
-    p.add_argument("--k1-range", nargs=2, type=int, metavar=("LO", "HI"), help="k1 ~ U(LO, HI)")
-    p.add_argument("--k2-range", nargs=2, type=int, metavar=("LO", "HI"), help="k2 ~ U(LO, HI)")
-    p.add_argument("--seed", type=int)
+    p.add_argument("--out", required=True, type=Path, help="run directory")
+    p.add_argument(
+        "--expert",
+        type=Path,
+        help="stage-1 run directory or shipped expert's name (macopo, init_from_expert)",
+    )
+    p.add_argument(
+        "--iterations",
+        type=integer,
+        help="iterations of the stage (default: "
+        + _preset_text(presets, lambda c: c.iterations)
+        + ")",
+    )
+    p.add_argument("--k1-range", nargs=2, type=integer, metavar=("LO", "HI"),
+                   help="k1 ~ U(LO, HI)")  # fmt: skip
+    p.add_argument("--k2-range", nargs=2, type=integer, metavar=("LO", "HI"),
+                   help="k2 ~ U(LO, HI)")  # fmt: skip
+    p.add_argument(
+        "--seed", type=integer, help="default: " + _preset_text(presets, lambda c: c.seed)
+    )
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
         "--per-device-batch",
-        type=int,
+        type=integer,
         metavar="B",
         help="episodes per device and iteration: sets --batch-size to B x --num-devices",
     )
@@ -143,13 +232,14 @@ def _train_parser(sub):
         "(SLURM, Open MPI, ...); --num-devices defaults to every device of all processes",
     )
     group.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address")
-    group.add_argument("--num-processes", type=int, metavar="P", help="processes of the run")
-    group.add_argument("--process-id", type=int, metavar="I", help="this process, 0..P-1")
-    presets = {name: TrainConfig.preset(name) for name in PRESETS}
+    group.add_argument("--num-processes", type=integer, metavar="P",
+                       help="processes of the run")  # fmt: skip
+    group.add_argument("--process-id", type=integer, metavar="I", help="this process, 0..P-1")
+    envs = {k: c.env for k, c in presets.items()}
     fields = {
         "train": _add_fields(p, TrainConfig, "", presets, skip=_SPECIAL),
         "env": _add_fields(
-            p, EnvConfig, "env.", {k: c.env for k, c in presets.items()}, ("max_k1", "max_k2")
+            p, EnvConfig, "", envs, ("max_k1", "max_k2"), hidden_prefix="env.", dest="env."
         ),
         "model": _add_fields(p, ModelConfig, "model.", {k: c.model for k, c in presets.items()}),
     }
@@ -157,27 +247,51 @@ def _train_parser(sub):
 
 
 def _collect(args, fields) -> dict:
-    """{field: value} of the options given; `fields`: {dest: (field, converter)} or
-    {dest: (field, converter, flag)}. A value that does not convert names its option."""
+    """{field: value} of the options given; `fields`: {dest: (field, converter, option)}.
+    A value that does not convert names its option."""
     out = {}
-    for dest, (name, convert, *flag) in fields.items():
+    for dest, (name, convert, flag) in fields.items():
         raw = getattr(args, dest)
         if raw is None:
             continue
         try:
             out[name] = convert(raw)
         except ValueError as e:
-            flag = flag[0] if flag else "--" + dest.replace("__", ".").replace("_", "-")
             raise ValueError(f"{flag}: {e}") from None
     return out
 
 
+def _naming_the_option(error: ValueError, fields: dict[str, dict]) -> ValueError:
+    """`error` of a config's check, its message led by the option of the field it names
+    ("EnvConfig.num_vehicles must be ..." -> "--num-vehicles: EnvConfig.num_vehicles
+    must be ..."); `fields`: {config class name: its fields, as `_collect` takes them}."""
+    text = str(error)
+    head = text.split(" ", 1)[0].rstrip(":")
+    owner, _, field = head.rpartition(".")
+    for cls, options in fields.items():
+        for name, _convert, flag in options.values():
+            if name == field and owner in ("", cls) and not text.startswith("--"):
+                return ValueError(f"{flag}: {text}")
+    return error
+
+
 def config_from_args(args):
-    """The `TrainConfig` the parsed `jaxvrp train` options describe."""
-    from jaxvrp.env.config import EnvConfig
+    """The `TrainConfig` the parsed `jaxvrp train` options describe; `ValueError` naming
+    the option of a bad value."""
     from jaxvrp.train.config import TrainConfig
 
     base = TrainConfig.preset(args.preset, args.stage)
+    f = args.fields
+    every = {"TrainConfig": f["train"], "EnvConfig": f["env"], "ModelConfig": f["model"]}
+    try:
+        return _train_config(args, base)
+    except ValueError as e:
+        raise _naming_the_option(e, every) from None
+
+
+def _train_config(args, base):
+    from jaxvrp.env.config import EnvConfig
+
     overrides = _collect(args, args.fields["train"])
     env = _collect(args, args.fields["env"])
     model = _collect(args, args.fields["model"])
@@ -283,53 +397,65 @@ def _lookahead(text: str) -> tuple[int, int | None]:
         ) from None
 
 
-def add_sweep_options(parser) -> dict[str, tuple[str, object]]:
-    """One option per `SweepConfig` field, its help and default the field's own; a bool
-    that is on by default is turned off by `--no-NAME`. Returns {dest: (field, converter)}."""
+def add_sweep_options(parser) -> dict[str, tuple[str, object, str]]:
+    """One option per `SweepConfig` field, its help the field's entry in the class's
+    Attributes and its default the field's; a bool that is on by default is turned off
+    by `--no-NAME`. Returns {dest: (field, converter, option)}."""
     from jaxvrp.eval.config import SweepConfig
 
     hints = typing.get_type_hints(SweepConfig)
+    docs = attribute_docs(SweepConfig)
     group = parser.add_argument_group("SweepConfig fields")
     out = {}
     for f in dataclasses.fields(SweepConfig):
-        flag = f.metadata.get("flag") or "--" + f.name.replace("_", "-")
+        flag, *older = _SWEEP_FLAGS.get(f.name, ("--" + f.name.replace("_", "-"),))
         dest = "sweep__" + f.name
-        text = f.metadata["help"]
+        text = docs[f.name]
         if f.default is not None and "default" not in text:
             shown = " ".join(map(str, f.default)) if isinstance(f.default, tuple) else f.default
             text += f" (default: {shown})"
         if hints[f.name] is bool and f.default is True:
             flag = "--no-" + f.name.replace("_", "-")
             group.add_argument(flag, dest=dest, action="store_const", const=False,
-                               help=f"turn {f.name} off: {f.metadata['help']}")  # fmt: skip
+                               help=f"turn {f.name} off: {docs[f.name]}")  # fmt: skip
             out[dest] = (f.name, lambda v: v, flag)
             continue
         if f.name == "views":
-            kwargs = {"nargs": "+", "metavar": "K1:K2"}
+            kwargs: dict = {"nargs": "+"}
             convert = lambda values: tuple(_view(v) for v in values)  # noqa: E731
         elif f.name == "lookahead":
             kwargs, convert = {}, _lookahead
         else:
             kwargs, convert = _parser_for(hints[f.name])
-        if f.metadata.get("metavar"):
-            kwargs["metavar"] = f.metadata["metavar"]
+        if f.name in _SWEEP_METAVARS:
+            kwargs["metavar"] = _SWEEP_METAVARS[f.name]
         group.add_argument(flag, dest=dest, default=None, help=text, **kwargs)
+        for old in older:
+            group.add_argument(old, dest=dest, default=None, help=argparse.SUPPRESS, **kwargs)
         out[dest] = (f.name, convert, flag)
     return out
 
 
 def _evaluate_parser(sub):
+    from jaxvrp.shipped import shipped_instances, shipped_policies
+
     p = sub.add_parser(
         "evaluate",
         help="k-sweep of trained runs against the baselines",
-        description="The k-sweep (SPEC section 6): trained runs (directories or shipped "
-        "names) on a fixed set of instances for every view of the grid (k1 = 1..M-1 at "
-        "k2 = N; k2 up to N at k1 = M-1), with the FO expert, the heuristics and "
-        "optionally the PyVRP hindsight reference on the same instances. Writes "
-        "sweep.json, sweep.csv, sweep.md and the plots (Figs. 4 and 5, TV distance). "
-        "Every field of SweepConfig is an option.",
+        description="The k-sweep: trained runs (directories or shipped names) on a fixed "
+        "set of instances for every view of the grid (k1 = 1..M-1 at k2 = N; k2 up to N "
+        "at k1 = M-1), with the FO expert, the heuristics and optionally the PyVRP "
+        "hindsight reference on the same instances. Prints a summary; writes sweep.json, "
+        "sweep.csv, sweep.md (every row) and the plots (Figs. 4 and 5, TV distance). "
+        "Every field of SweepConfig is an option. Shipped instance files, by name: "
+        + ", ".join(shipped_instances())
+        + ".",
     )
-    p.add_argument("runs", nargs="+", help="run directories or shipped policy names")
+    p.add_argument(
+        "runs",
+        nargs="+",
+        help="run directories or shipped policy names: " + ", ".join(shipped_policies()),
+    )
     p.add_argument(
         "--out",
         type=Path,
@@ -341,10 +467,14 @@ def _evaluate_parser(sub):
 
 def sweep_config_from_args(args, fields=None):
     """The `SweepConfig` the parsed options of `add_sweep_options` (`fields`, default
-    `args.fields`) describe; `ValueError` naming the field of a bad value."""
+    `args.fields`) describe; `ValueError` naming the option of a bad value."""
     from jaxvrp.eval.config import SweepConfig
 
-    return SweepConfig(**_collect(args, args.fields if fields is None else fields))
+    fields = args.fields if fields is None else fields
+    try:
+        return SweepConfig(**_collect(args, fields))
+    except ValueError as e:
+        raise _naming_the_option(e, {"SweepConfig": fields}) from None
 
 
 def _evaluate(args) -> int:
@@ -353,7 +483,8 @@ def _evaluate(args) -> int:
     import jax
 
     from jaxvrp.eval.protocol import k_sweep
-    from jaxvrp.eval.report import markdown_table, write_sweep
+    from jaxvrp.eval.report import summary_table, write_sweep
+    from jaxvrp.eval.results import EXPERT
     from jaxvrp.eval.runs import default_expert
 
     config = sweep_config_from_args(args)
@@ -375,6 +506,21 @@ def _evaluate(args) -> int:
         if expert is None:
             print("no FO expert found for the first run (--expert): no ratios, no TV distance")
         config = dataclasses.replace(config, expert=expert)
+    if config.expert is not None:
+        from jaxvrp.eval.runs import same_run
+
+        for run in args.runs:
+            if same_run(run, config.expert):
+                print(f"{run} is the FO expert: its full view is the '{EXPERT}' row")
+    if config.files is not None and config.vehicles is None:
+        from jaxvrp.env.instance_files import file_fleet
+        from jaxvrp.eval.protocol import FILE_FLEET
+
+        for path in config.files:
+            m = file_fleet(path)
+            said = "the file's fleet" if m else f"the file states none: {FILE_FLEET}"
+            print(f"{Path(path).stem}: {m or FILE_FLEET} vehicles ({said}; "
+                  "--num-vehicles M to choose)")  # fmt: skip
     t0 = time.perf_counter()
     result = k_sweep(args.runs, config, cache_dir=args.out)
     recorded = dataclasses.asdict(config)
@@ -390,8 +536,9 @@ def _evaluate(args) -> int:
         "seconds": time.perf_counter() - t0,
     }
     paths = write_sweep(result, args.out, settings)
-    print(markdown_table(result.rows))
-    print(f"\n{settings['seconds']:.0f} s; wrote " + ", ".join(str(p) for p in paths))
+    print(summary_table(result.rows))
+    print(f"\nevery row (each view): {args.out / 'sweep.md'}")
+    print(f"{settings['seconds']:.0f} s; wrote " + ", ".join(str(p) for p in paths))
     return 0
 
 
@@ -417,29 +564,36 @@ def _plot(args) -> int:
 
 
 def _render_parser(sub):
+    from jaxvrp.shipped import shipped_instances, shipped_policies
+
     p = sub.add_parser(
         "render",
         help="animate one episode (GIF or HTML)",
-        description="One episode of a policy as an animation, a frame per decision: "
+        description="One episode of a policy as an animation, a frame per decision and "
+        "one for the end (the total reward): "
         "vehicles moving, customers appearing, served, late and expired, the acting "
         "vehicle's observed neighbourhood, the running reward. POLICY: a run directory, "
         "a shipped policy's name or a heuristic (random, nearest_feasible, "
         "earliest_due_feasible).",
     )
-    p.add_argument("policy", help="run directory, shipped policy or heuristic")
-    p.add_argument("--file", type=Path, default=None, help="a Solomon or VRPLIB file")
-    p.add_argument("--vehicles", type=int, default=None, help="fleet size with --file")
-    p.add_argument("--num-customers", type=int, default=None,
+    p.add_argument("policy", help="run directory, shipped policy ("
+                   + ", ".join(shipped_policies()) + ") or heuristic")  # fmt: skip
+    p.add_argument("--file", type=Path, default=None, help="a Solomon or VRPLIB file, or a "
+                   "shipped one by name (" + ", ".join(shipped_instances()) + ")")  # fmt: skip
+    p.add_argument("--num-customers", type=integer, default=None, metavar="N",
                    help="N of a generated instance (default: the policy's, else 20)")  # fmt: skip
-    p.add_argument("--num-vehicles", type=int, default=None,
-                   help="M of a generated instance (default: the policy's, else 4)")  # fmt: skip
-    p.add_argument("--seed", type=int, default=0, help="of the generated instance")
-    p.add_argument("--k1", type=int, default=None, help="vehicles observed (default M-1)")
-    p.add_argument("--k2", type=int, default=None, help="customers observed (default min(20, N))")
+    p.add_argument("--num-vehicles", type=integer, default=None, metavar="M",
+                   help="M (default: with --file the file's fleet, else the policy's, "
+                   "else 4)")  # fmt: skip
+    p.add_argument("--vehicles", type=integer, dest="num_vehicles", help=argparse.SUPPRESS)
+    p.add_argument("--seed", type=integer, default=0, help="of the generated instance")
+    p.add_argument("--k1", type=integer, default=None, help="vehicles observed (default M-1)")
+    p.add_argument("--k2", type=integer, default=None,
+                   help="customers observed (default min(20, N))")  # fmt: skip
     p.add_argument("--lookahead", default=None, metavar="S:C",
                    help="play the policy with lookahead: S futures, C candidates (or 'all') "
                    "at each decision (jaxvrp.make_lookahead_policy)")  # fmt: skip
-    p.add_argument("--fps", type=float, default=2.0, help="frames (decisions) per second")
+    p.add_argument("--fps", type=number, default=2.0, help="frames (decisions) per second")
     p.add_argument("--out", type=Path, default=Path("episode.gif"), help=".gif or .html")
     p.set_defaults(handler=_render)
 
@@ -469,9 +623,19 @@ def _render(args) -> int:
     if args.file is not None:
         from jaxvrp.env.instance_files import read_instance
 
-        if args.vehicles is None or args.vehicles < 1:
-            raise ValueError("--file needs --vehicles >= 1 (the fleet is not in the file)")
-        config, instance = read_instance(args.file, args.vehicles)
+        if args.num_customers is not None:
+            raise ValueError("--num-customers is for generated instances; a file gives its own")
+        if args.num_vehicles is not None and args.num_vehicles < 1:
+            raise ValueError(f"--num-vehicles must be >= 1; got {args.num_vehicles}")
+        try:
+            config, instance = read_instance(args.file, args.num_vehicles)
+        except ValueError as e:
+            if args.num_vehicles is None and "states no fleet size" in str(e):
+                raise ValueError(f"{e} (--num-vehicles M)") from None
+            raise
+        if args.num_vehicles is None:
+            print(f"{args.file.stem}: {config.num_vehicles} vehicles (the file's fleet; "
+                  "--num-vehicles M to choose)")  # fmt: skip
     else:
         base = trained if trained is not None else EnvConfig(num_customers=20, num_vehicles=4)
         n = args.num_customers if args.num_customers is not None else base.num_customers
@@ -538,9 +702,12 @@ def enable_compilation_cache() -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from jaxvrp import __version__
+
     parser = argparse.ArgumentParser(
         prog="jaxvrp", description="Multi-vehicle routing under restricted observability."
     )
+    parser.add_argument("--version", action="version", version=f"jaxvrp {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     _train_parser(sub)
     _evaluate_parser(sub)

@@ -4,12 +4,93 @@ inputs, and bad options stopped before any compute with the option named."""
 from __future__ import annotations
 
 import json
+import re
+import subprocess
+import sys
 
 import pytest
 from test_instance_files import SOLOMON
 
-from jaxvrp.cli import main
+import jaxvrp
+from jaxvrp.cli import build_parser, config_from_args, main, sweep_config_from_args
 from jaxvrp.eval import EXPERT
+from jaxvrp.train.config import TrainConfig
+
+
+def _help(capsys, *command) -> str:
+    """The --help text of `jaxvrp *command`, its whitespace runs made single spaces."""
+    with pytest.raises(SystemExit) as exit_info:
+        main([*command, "--help"])
+    assert exit_info.value.code == 0
+    return " ".join(capsys.readouterr().out.split())
+
+
+def test_version_and_help_answer_without_importing_jax():
+    code = (
+        "import sys\nfrom jaxvrp.cli import main\n"
+        "for argv in (['--help'], ['train', '--help'], ['evaluate', '--help'],"
+        " ['render', '--help'], ['--version']):\n"
+        "    try:\n        main(argv)\n    except SystemExit:\n        pass\n"
+        "print('heavy:', sorted(m for m in ('jax', 'flax', 'optax', 'orbax') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.rstrip().endswith("heavy: []")
+    assert f"jaxvrp {jaxvrp.__version__}" in out.stdout
+
+
+def test_help_quotes_the_defaults_the_code_has(capsys):
+    cpu, paper = TrainConfig.preset("cpu"), TrainConfig.preset("paper")
+    text = _help(capsys, "train")
+    assert (
+        f"iterations of the stage (default: {cpu.iterations} (cpu), {paper.iterations} (paper))"
+        in text
+    )
+    assert f"model width {cpu.model.embed_dim} (cpu), {paper.model.embed_dim} (paper)" in text
+    assert f"--batch-size INT default: {cpu.batch_size} (cpu), {paper.batch_size} (paper)" in text
+    text = _help(capsys, "evaluate")
+    assert "(default: 1000)" in text and "(default: 12345)" in text  # SweepConfig's own
+    bare = text.replace(" ", "")  # argparse wraps the list at its hyphens
+    assert ",".join(jaxvrp.shipped_policies()) in bare  # the names to evaluate
+    assert ",".join(jaxvrp.shipped_instances()) in bare
+
+
+def test_one_spelling_of_the_problem_size_in_every_command(capsys):
+    listed = {cmd: _help(capsys, cmd) for cmd in ("train", "evaluate", "render")}
+    for cmd, text in listed.items():
+        assert "--num-customers" in text and "--num-vehicles" in text, cmd
+        assert not re.search(r"(?<![\w-])--(vehicles|sizes|env\.[a-z-]+)\b", text), cmd
+    parser = build_parser()
+    train = ["train", "--stage", "expert", "--out", "x"]
+    for spelling in (["--num-customers", "7", "--num-vehicles", "3"],
+                     ["--env.num-customers", "7", "--env.num-vehicles", "3"]):  # fmt: skip
+        env = config_from_args(parser.parse_args([*train, *spelling])).env
+        assert (env.num_customers, env.num_vehicles) == (7, 3)
+    for spelling in (["--num-customers", "7", "--num-vehicles", "3"],
+                     ["--sizes", "7", "--vehicles", "3"]):  # fmt: skip
+        config = sweep_config_from_args(parser.parse_args(["evaluate", "r", *spelling]))
+        assert (config.sizes, config.vehicles) == ((7,), (3,))
+    for spelling in ("--num-vehicles", "--vehicles"):
+        assert parser.parse_args(["render", "p", spelling, "3"]).num_vehicles == 3
+
+
+def test_bad_values_name_the_option_in_plain_words(capsys):
+    train = ["train", "--stage", "mapg", "--out", "never"]
+    for argv, message in [
+        ([*train, "--num-vehicles", "0"], "--num-vehicles: EnvConfig.num_vehicles must be"),
+        ([*train, "--batch-size", "0"], "--batch-size: TrainConfig.batch_size must be"),
+        ([*train, "--model.embed-dim", "abc"], "--model.embed-dim: expected an integer; got 'abc'"),
+        (["evaluate", "r", "--num-vehicles", "0"], "--num-vehicles: vehicles must be an int >= 1"),
+        (["evaluate", "r", "--instances", "x"], "--instances: expected an integer; got 'x'"),
+    ]:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and "invalid literal" not in err, (argv, err)
+    for argv in (["render", "p", "--k1", "x"], [*train, "--iterations", "1.5"]):
+        with pytest.raises(SystemExit) as exit_info:
+            main(argv)
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err
+        assert "expected an integer; got" in err and "invalid int value" not in err
 
 
 def test_cli_reports_bad_values_before_any_compute(tmp_path, capsys):
@@ -39,7 +120,7 @@ def test_cli_evaluates_a_file_with_baselines_and_hindsight(tmp_path, capsys):
     path.write_text(SOLOMON)
     out = tmp_path / "eval"
     args = ["evaluate", "cpu-macopo-k20", "--expert", "cpu-expert", "--file", str(path)]
-    args += ["--vehicles", "2", "--k2", "1", "3", "--hindsight", "0.05", "--out", str(out)]
+    args += ["--num-vehicles", "2", "--k2", "1", "3", "--hindsight", "0.05", "--out", str(out)]
     assert main([*args, "--no-progress"]) == 0
     data = json.loads((out / "sweep.json").read_text())
     methods = {r["method"] for r in data["rows"]}
@@ -62,14 +143,16 @@ def test_cli_evaluates_a_file_with_baselines_and_hindsight(tmp_path, capsys):
     (timing,) = [t for t in data["timings"] if t["method"] == "hindsight"]
     assert timing["solver_s_per_instance"] > 0 and timing["late"] == 0
     assert "hindsight" in capsys.readouterr().out
-    # --views replaces the grid for files too (the policy's program is reused)
+    # --views replaces the grid for files too (the policy's program is reused); without
+    # --num-vehicles the fleet is the file's own (2), and the output says so
     out2 = tmp_path / "views"
     args = ["evaluate", "cpu-macopo-k20", "--expert", "cpu-expert", "--file", str(path)]
-    args += ["--vehicles", "2", "--views", "1:1", "5:9", "--no-baselines", "--out", str(out2)]
+    args += ["--views", "1:1", "5:9", "--no-baselines", "--out", str(out2)]
     assert main([*args, "--no-progress"]) == 0
+    assert "tiny: 2 vehicles (the file's fleet" in capsys.readouterr().out
     rows = json.loads((out2 / "sweep.json").read_text())["rows"]
     views = {(r["k1"], r["k2"]) for r in rows if r["method"] == "cpu-macopo-k20"}
-    assert views == {(1, 1), (1, 3)}
+    assert views == {(1, 1), (1, 3)} and {r["M"] for r in rows} == {2}
     # bad values stop before any compute, with the option named
     assert main(["evaluate", "cpu-expert", "--instances", "0"]) == 2
     assert "instances must be an int >= 1" in capsys.readouterr().err

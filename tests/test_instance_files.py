@@ -4,13 +4,12 @@ named."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import jax
 import numpy as np
 import pytest
 
-from jaxvrp import SERVED, VRPTW, read_instance
+from jaxvrp import SERVED, VRPTW, example_file, read_instance, shipped_instances
+from jaxvrp.env.instance_files import file_fleet
 
 SOLOMON = """TINY
 
@@ -171,13 +170,31 @@ def test_a_file_of_ten_thousand_customers_reads_in_one_pass(tmp_path):
 
 
 @pytest.mark.parametrize("name,horizon", [("R101", 230.0), ("RC101", 240.0)])
-def test_real_solomon_files_read_when_present(name, horizon):
-
-    path = Path(__file__).resolve().parents[2] / "shared" / "data" / "solomon" / f"{name}.txt"
-    if not path.exists():
-        pytest.skip(f"{path} not present")
-    cfg, inst = read_instance(path, num_vehicles=25)
-    assert cfg.num_customers == 100 and cfg.horizon == horizon
+def test_the_shipped_solomon_files_read_by_name_with_their_own_fleet(name, horizon):
+    # R101 and RC101 ship with the package: read by name, their fleet (25) the file's
+    path = example_file(name)
+    assert path.is_file() and name in shipped_instances()
+    assert file_fleet(name) == 25
+    cfg, inst = read_instance(name)
+    assert (cfg.num_customers, cfg.num_vehicles, cfg.horizon) == (100, 25, horizon)
+    assert read_instance(f"{name}.txt", 7)[0].num_vehicles == 7  # the caller's fleet wins
     assert np.all(np.asarray(inst.due) >= np.asarray(inst.ready))
     state, ts = VRPTW(cfg).init(inst, 24, 100)
     assert bool(ts.observation.action_mask.any()) and not bool(state.done)
+    with pytest.raises(ValueError, match=r"R102: no instance file of that name ships .*R101"):
+        example_file("R102")
+
+
+def test_the_fleet_is_the_file_s_when_none_is_given(tmp_path):
+    solomon, vrplib = tmp_path / "s.txt", tmp_path / "v.txt"
+    solomon.write_text(SOLOMON)
+    assert file_fleet(solomon) == 2 and read_instance(solomon)[0].num_vehicles == 2
+    vrplib.write_text(VRPLIB)  # no VEHICLES entry: the caller must say
+    assert file_fleet(vrplib) is None
+    with pytest.raises(ValueError, match=r"v\.txt: states no fleet size .*give num_vehicles"):
+        read_instance(vrplib)
+    vrplib.write_text(VRPLIB.replace("CAPACITY : 50", "CAPACITY : 50\nVEHICLES : 4"))
+    assert file_fleet(vrplib) == 4 and read_instance(vrplib)[0].num_vehicles == 4
+    solomon.write_text(SOLOMON.replace("  2         50", "  2.5       50"))
+    with pytest.raises(ValueError, match=r"s\.txt, line 5: the fleet size '2.5' is not"):
+        read_instance(solomon)

@@ -1,8 +1,8 @@
 """Real instances: Solomon-format and VRPLIB-format VRPTW files as an `EnvConfig` and an
-`Instance` (SPEC section 7), read by a strict parser of their own that names the line of
+`Instance` (`read_instance`), read by a strict parser of their own that names the line of
 anything wrong.
 
-Mapping (decisions where the formats and the spec are silent):
+Mapping (decisions where the formats are silent):
 - node 0 of the file (VRPLIB: its single depot) is the depot; the other nodes, in file
   order, are customers 1..N; coordinates and times are taken as given (distance units are
   km, time units minutes, one unit of distance per unit of time at the mean speed 1);
@@ -12,7 +12,8 @@ Mapping (decisions where the formats and the spec are silent):
   times as given, >= 0; coordinates >= 0 (the environment's positions lie in
   [0, grid_size]: translate a file with negative ones); every customer is known at t = 0
   (reveal 0) with the configured price; demands and vehicle capacity are ignored (the
-  problem has none), and so is the file's vehicle count: `num_vehicles` is the caller's;
+  problem has none); the fleet is the caller's `num_vehicles`, else the file's own
+  (a Solomon file's VEHICLE NUMBER, a VRPLIB file's `VEHICLES` entry);
 - travel speeds: exactly the mean speed with `speed_std` 0 (deterministic travel), else
   N(1, speed_std^2) per (vehicle, destination node), clipped below at 0.1, from `key`;
 - `grid_size` of the returned config: the largest coordinate rounded up (it scales no
@@ -43,6 +44,7 @@ import numpy as np
 
 from jaxvrp.env.config import EnvConfig
 from jaxvrp.env.types import Instance
+from jaxvrp.shipped import instance_path
 
 # The largest magnitude a number in a file may have: the environment computes in float32
 # (about 7 significant digits), where 1e9 minutes or km already resolve to about 100.
@@ -94,6 +96,37 @@ def _format_of(f: _File) -> str:
         "neither a Solomon file (VEHICLE and CUSTOMER sections) nor a VRPLIB file "
         "(NODE_COORD_SECTION)",
     )
+
+
+def _file_fleet(f: _File, fmt: str) -> int | None:
+    """The fleet size the file states (Solomon: the first number after the VEHICLE line;
+    VRPLIB: `VEHICLES : m`), None if it states none; `ValueError` if it is not an
+    integer >= 1."""
+    upper = [line.strip().upper() for line in f.lines]
+    found: tuple[str, int] | None = None
+    if fmt == "solomon":
+        start = upper.index("VEHICLE")
+        for i in range(start + 1, len(f.lines)):
+            if upper[i] == "CUSTOMER":
+                break
+            tokens = upper[i].split()
+            if tokens and tokens[0].lstrip("+-").replace(".", "", 1).isdigit():
+                found = (tokens[0], i + 1)
+                break
+    else:
+        for i, line in enumerate(upper):
+            if line.endswith("_SECTION"):
+                break
+            key, _, value = line.partition(":")
+            if key.strip() == "VEHICLES":
+                found = (value.strip(), i + 1)
+                break
+    if found is None:
+        return None
+    text, line = found
+    if not (text.isdigit() and int(text) >= 1):
+        raise f.error(line, f"the fleet size {text!r} is not an integer >= 1")
+    return int(text)
 
 
 def _node_id(f: _File, i: int, x: float, expected: int, what: str) -> None:
@@ -204,30 +237,19 @@ def _read_vrplib(f: _File):
     return xy, tw, service, lines, depot
 
 
-def read_instance(
-    path: str | os.PathLike,
-    num_vehicles: int,
-    speed_std: float = 0.0,
-    key: jax.Array | None = None,
-    buffers: tuple[int, int] | None = None,
-    **config_overrides,
-) -> tuple[EnvConfig, Instance]:
-    """(env_config, instance) of a Solomon or VRPLIB VRPTW file (module docstring for the
-    mapping). `config_overrides` set other `EnvConfig` fields (price, penalty, ...).
-    `buffers` (N, M): the instance padded into buffers of N customers and M vehicles
-    (`jaxvrp.env.padding`; the file's n <= N and `num_vehicles` <= M), with the config's
-    N and M those buffers, so that files of different sizes and generated instances
-    share one compiled program where the rest of their configs agree (a file's horizon
-    is its own). A missing, malformed or unrepresentable file raises
-    `ValueError` naming the file and what is wrong; so does `speed_std` > 0 without a
-    `key`, or buffers smaller than the file."""
-    path = Path(path)
+def file_fleet(path: str | os.PathLike) -> int | None:
+    """The fleet size a Solomon or VRPLIB file states (a shipped name resolves as in
+    `read_instance`), None if it states none; `ValueError` for a file that cannot be
+    read or a fleet that is not an integer >= 1."""
+    path = instance_path(path)
+    f = _File(path, _text_of(path))
+    return _file_fleet(f, _format_of(f))
+
+
+def _text_of(path: Path) -> str:
+    """The file's text; `ValueError` naming it if it is missing or not text."""
     if not path.is_file():
         raise ValueError(f"{path}: no such file")
-    if not (isinstance(speed_std, (int, float)) and math.isfinite(speed_std) and speed_std >= 0):
-        raise ValueError(f"speed_std must be a finite number >= 0; got {speed_std!r}")
-    if speed_std > 0 and key is None:
-        raise ValueError("speed_std > 0 needs a PRNG key to draw the travel speeds")
     try:
         text = path.read_bytes().decode("utf-8")
     except UnicodeDecodeError:
@@ -236,8 +258,42 @@ def read_instance(
         raise ValueError(f"{path}: cannot be read ({e})") from None
     if "\x00" in text:
         raise ValueError(f"{path}: not a text file (it holds NUL bytes)")
-    f = _File(path, text)
-    xy, tw, service, lines, d = _read_solomon(f) if _format_of(f) == "solomon" else _read_vrplib(f)
+    return text
+
+
+def read_instance(
+    path: str | os.PathLike,
+    num_vehicles: int | None = None,
+    speed_std: float = 0.0,
+    key: jax.Array | None = None,
+    buffers: tuple[int, int] | None = None,
+    **config_overrides,
+) -> tuple[EnvConfig, Instance]:
+    """(env_config, instance) of a Solomon or VRPLIB VRPTW file (module docstring for the
+    mapping): `path` a file, or the name of one that ships with jaxvrp ("R101",
+    "RC101": `jaxvrp.shipped`) when no file of that name exists. `num_vehicles`: the
+    fleet M; `None` takes the file's own (`ValueError` if it states none).
+    `config_overrides` set other `EnvConfig` fields (price, penalty, ...).
+    `buffers` (N, M): the instance padded into buffers of N customers and M vehicles
+    (`jaxvrp.env.padding`; the file's n <= N and `num_vehicles` <= M), with the config's
+    N and M those buffers, so that files of different sizes and generated instances
+    share one compiled program where the rest of their configs agree (a file's horizon
+    is its own). A missing, malformed or unrepresentable file raises
+    `ValueError` naming the file and what is wrong; so does `speed_std` > 0 without a
+    `key`, or buffers smaller than the file."""
+    path = instance_path(path)
+    if not (isinstance(speed_std, (int, float)) and math.isfinite(speed_std) and speed_std >= 0):
+        raise ValueError(f"speed_std must be a finite number >= 0; got {speed_std!r}")
+    if speed_std > 0 and key is None:
+        raise ValueError("speed_std > 0 needs a PRNG key to draw the travel speeds")
+    f = _File(path, _text_of(path))
+    fmt = _format_of(f)
+    xy, tw, service, lines, d = _read_solomon(f) if fmt == "solomon" else _read_vrplib(f)
+    if num_vehicles is None:
+        num_vehicles = _file_fleet(f, fmt)
+        if num_vehicles is None:
+            raise f.error(None, "states no fleet size (no VEHICLE number, no VEHICLES "
+                          "entry): give num_vehicles")  # fmt: skip
     nodes = xy.shape[0]
     order = [d] + [i for i in range(nodes) if i != d]
     xy, tw, service = xy[order], tw[order], service[order]

@@ -2,7 +2,7 @@
 
 It drives the Python API (`jaxvrp.k_sweep(runs, SweepConfig(...))`, or its fields as
 keywords), the `jaxvrp evaluate` options (one option per field, generated from the
-fields and their help texts, as `jaxvrp train`'s are from `TrainConfig`) and
+fields, their help the class's Attributes section) and
 `benchmarks/k_sweep.py`. A bad value raises `ValueError` naming the field and what it
 allows, when the config is made: before anything is loaded or compiled.
 """
@@ -13,16 +13,6 @@ import dataclasses
 import math
 import numbers
 import os
-from typing import Any
-
-
-def _field(default: Any, help: str, flag: str | None = None, metavar: str | None = None):
-    """A field with its `jaxvrp evaluate` help text (and its option's name and value's
-    name where they are not the field's own)."""
-    return dataclasses.field(
-        default=default, metadata={"help": help, "flag": flag, "metavar": metavar}
-    )
-
 
 # The fields that hold sequences: given as any sequence (a list, an array), stored as tuples.
 _SEQUENCES = ("sizes", "vehicles", "files", "k2", "views", "labels", "hindsight",
@@ -41,90 +31,73 @@ def _as_int(x):
 
 @dataclasses.dataclass(frozen=True)
 class SweepConfig:
-    """Every setting of a k-sweep (SPEC section 6) of trained runs. Sequences may be
-    given as lists; they are stored as tuples (the config is hashable)."""
+    """Every setting of a k-sweep of trained runs (the protocol: the Evaluation page).
+    Sequences may be given as lists; they are stored as tuples (the config is hashable).
+    Each field is also a `jaxvrp evaluate` option, its help the text below.
+
+    Attributes:
+      instances: Instances per problem size (generated sets).
+      seed: Seed of the fixed instance sets (and of sampling).
+      sizes: Customers per instance, one set per size.
+      vehicles: Fleet size M, one value or one per size (default: the first run's training fleet;
+        for files, the fleet the file states, else 10).
+      files: Solomon or VRPLIB files to sweep instead of generated instances, paths or the names of
+        the shipped R101 and RC101 (one set each; sizes and instances do not apply).
+      speed_std: Travel-speed noise of the files' instances (files only).
+      k2: The k2 grid (default: ten values evenly spaced up to N); values above a set's N are left
+        out for that set.
+      views: These K1:K2 views instead of the grid (k1 clipped to M-1, k2 to N per set): for large
+        sizes, where the grid has M-1 views on its k1 axis.
+      expert: FO expert run (default: the one the first run was trained against, or the run itself
+        for an expert run).
+      labels: Names of the runs in tables and plots (default: as given).
+      samples: 1 = greedy decoding; S > 1 = the best of S sampled episodes on the instance's own
+        realised speeds: a choice made with hindsight, not an online decoding (labelled 'best of S
+        (hindsight)' in every output).
+      baselines: The heuristics (random, nearest, earliest due).
+      hindsight: The PyVRP hindsight reference, seconds per instance (one value, or one per size;
+        needs the hindsight extra).
+      rolling_horizon: The rolling-horizon baseline: PyVRP re-plans at every decision, seconds each,
+        at the full view and at each rolling_k2 (needs the hindsight extra).
+      rolling_k2: PO views k2 of the rolling-horizon baseline.
+      rolling_iterations: Also stop each re-plan after this many PyVRP iterations (reproducible
+        runs).
+      workers: Processes for the PyVRP solves (hindsight, rolling horizon).
+      lookahead: Lookahead at decision time (jaxvrp.make_lookahead_policy) over the FO expert, every
+        run and the earliest-due rule, at the full view: S:C = S futures of what is not known, C
+        candidate actions ('all': every valid one); labelled 'lookahead (S scenarios, C candidates)'
+        in every output.
+      buffers: Pad every set into buffers of N customers and M vehicles: one compiled program per
+        method for all sizes (files: one per horizon).
+      num_devices: Local devices the instances are split over.
+      progress: Progress bars.
+    """
 
     # The instances: generated (`sizes` x `instances`, from `seed`) or read from `files`.
-    instances: int = _field(1000, "instances per problem size (generated sets)")
-    seed: int = _field(12345, "seed of the fixed instance sets (and of sampling)")
-    sizes: tuple[int, ...] = _field((50, 100), "customers per instance, one set per size")
-    vehicles: tuple[int, ...] | None = _field(
-        None,
-        "fleet size M, one value or one per size (default: the first run's training "
-        "fleet; 10 for files)",
-    )
-    files: tuple[str, ...] | None = _field(
-        None,
-        "Solomon or VRPLIB files to sweep instead of generated instances (one set each; "
-        "sizes and instances do not apply)",
-        flag="--file",
-        metavar="PATH",
-    )
-    speed_std: float = _field(0.0, "travel-speed noise of the files' instances (files only)")
+    instances: int = 1000
+    seed: int = 12345
+    sizes: tuple[int, ...] = (50, 100)
+    vehicles: tuple[int, ...] | None = None
+    files: tuple[str, ...] | None = None
+    speed_std: float = 0.0
     # The views.
-    k2: tuple[int, ...] | None = _field(
-        None,
-        "the k2 grid (default: ten values evenly spaced up to N); values above a set's N "
-        "are left out for that set",
-    )
-    views: tuple[tuple[int, int], ...] | None = _field(
-        None,
-        "these K1:K2 views instead of the grid (k1 clipped to M-1, k2 to N per set): for "
-        "large sizes, where the grid has M-1 views on its k1 axis",
-    )
+    k2: tuple[int, ...] | None = None
+    views: tuple[tuple[int, int], ...] | None = None
     # The methods.
-    expert: str | None = _field(
-        None,
-        "FO expert run (default: the one the first run was trained against, or the run "
-        "itself for an expert run)",
-        metavar="RUN",
-    )
-    labels: tuple[str, ...] | None = _field(
-        None,
-        "names of the runs in tables and plots (default: as given)",
-        flag="--label",
-        metavar="NAME",
-    )
-    samples: int = _field(
-        1,
-        "1 = greedy decoding; S > 1 = the best of S sampled episodes on the instance's own "
-        "realised speeds: a choice made with hindsight, not an online decoding (labelled "
-        "'best of S (hindsight)' in every output)",
-    )
-    baselines: bool = _field(True, "the heuristics (random, nearest, earliest due)")
-    hindsight: tuple[float, ...] | None = _field(
-        None,
-        "the PyVRP hindsight reference, seconds per instance (one value, or one per size; "
-        "needs the hindsight extra)",
-        metavar="SECONDS",
-    )
-    rolling_horizon: float | None = _field(
-        None,
-        "the rolling-horizon baseline: PyVRP re-plans at every decision, seconds each, at "
-        "the full view and at each rolling_k2 (needs the hindsight extra)",
-        metavar="SECONDS",
-    )
-    rolling_k2: tuple[int, ...] = _field((20,), "PO views k2 of the rolling-horizon baseline")
-    rolling_iterations: int | None = _field(
-        None, "also stop each re-plan after this many PyVRP iterations (reproducible runs)"
-    )
-    workers: int = _field(1, "processes for the PyVRP solves (hindsight, rolling horizon)")
-    lookahead: tuple[int, int | None] | None = _field(
-        None,
-        "lookahead at decision time (jaxvrp.make_lookahead_policy) over the FO expert, every "
-        "run and the earliest-due rule, at the full view: S:C = S futures of what is not "
-        "known, C candidate actions ('all': every valid one); labelled 'lookahead (S "
-        "scenarios, C candidates)' in every output",
-        metavar="S:C",
-    )
+    expert: str | None = None
+    labels: tuple[str, ...] | None = None
+    samples: int = 1
+    baselines: bool = True
+    hindsight: tuple[float, ...] | None = None
+    rolling_horizon: float | None = None
+    rolling_k2: tuple[int, ...] = (20,)
+    rolling_iterations: int | None = None
+    workers: int = 1
+    lookahead: tuple[int, int | None] | None = None
     # How it runs (the same results whatever these are).
-    buffers: tuple[int, int] | None = _field(
-        None,
-        "pad every set into buffers of N customers and M vehicles: one compiled program "
-        "per method for all sizes (files: one per horizon)",
-    )
-    num_devices: int = _field(1, "local devices the instances are split over")
-    progress: bool = _field(True, "progress bars")
+    buffers: tuple[int, int] | None = None
+    num_devices: int = 1
+    progress: bool = True
 
     def __post_init__(self):
         for name in _SEQUENCES:
