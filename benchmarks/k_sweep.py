@@ -1,4 +1,4 @@
-"""Time of the full k-sweep protocol (SPEC section 6) for one trained policy.
+"""Time of the full k-sweep protocol (docs/evaluation.md) for one trained policy.
 
 Both grids (k1 = 1..M-1 at k2 = N; ten k2 up to N at k1 = M-1), N = 50 and N = 100,
 1,000 fixed instances each, greedy decoding, with the FO expert on the same instances

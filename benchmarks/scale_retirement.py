@@ -2,17 +2,17 @@
 scale-up and the re-scoring of the shipped policies with the guard
 (`ModelConfig.depot_guard`; benchmarks/RESULTS.md, "The scale-up").
 
-In a static instance a vehicle that picks the depot while at the depot is done for the
-day (SPEC section 2). For each size N:M and each run (a run directory or shipped name)
-this plays the same fixed instances (`fixed_instances`, seed 12345, greedy) with the
-guard off and on (`--guard`), PO runs at `--view` and experts with the full view, and
-the earliest-due rule with the same view. Per row: the mean reward with its 95%
-confidence interval, the paired difference from the rule (per instance, with its CI),
-the share of vehicles that serve nobody, the share of depot-at-the-depot picks made
-while a customer in view could still be reached in time at the mean speed (what the
-guard refuses), the depot picks per vehicle, when each vehicle first picks the depot
-(median over vehicles that do), and the customers served per vehicle (10th / 50th /
-90th percentiles).
+In a static instance a vehicle that picks the depot while at the depot is done for the day
+(the environment page of the docs). For each size N:M and each run (a run directory or
+shipped name) this plays the same fixed instances (`fixed_instances`, seed 12345, greedy)
+with the guard off and on (`--guard`), PO runs at `--view` and experts with the full view,
+and the earliest-due rule with the same view. Per row: the mean reward with its 95%
+confidence interval, the paired difference from the rule (per instance, with its CI), the
+share of vehicles that serve nobody, the share of depot-at-the-depot picks made while a
+customer in view could still be reached in time at the mean speed (what the guard
+refuses), the depot picks per vehicle, when each vehicle first picks the depot (median
+over vehicles that do), and the customers served per vehicle (10th / 50th / 90th
+percentiles).
 
     python benchmarks/scale_retirement.py cpu-mixed-macopo-k2 cpu-mixed-expert \\
         --sizes 50:10 100:20 200:40 500:100 1000:200 [--instances 100] [--view 9:20] \\

@@ -3,6 +3,7 @@ the training loops written for Jumanji drive jaxvrp. Needs the optional extra:
 `pip install "jaxvrp[jumanji]"`.
 
 Decisions (where Jumanji's conventions and jaxvrp's differ):
+
 - the action is a slot of the observation's `action_mask` (0 = the depot, i = the i-th
   observed customer), as Jumanji's discrete environments take indices into their
   masks; the adapter maps it to the node (`slot_to_node`) for `VRPTW.step`. A slot
@@ -39,7 +40,15 @@ from jaxvrp.env.types import Observation, State
 
 @struct.dataclass
 class JumanjiState:
-    """jaxvrp's state and the key Jumanji's auto-reset splits for the next episode."""
+    """jaxvrp's state and the key Jumanji's auto-reset splits for the next episode.
+
+    Attributes:
+        env_state: jaxvrp's `State` of the episode.
+        key: a PRNG key (`jax.random.key`), split by `reset` and kept by `step`, for
+            Jumanji's auto-reset wrapper to draw the next episode from.
+        observation: the acting vehicle's current view, kept so that `step` can map an
+            action slot to its node without observing again.
+    """
 
     env_state: State
     key: jax.Array  # a PRNG key (`jax.random.key`)
@@ -48,9 +57,32 @@ class JumanjiState:
 
 class JumanjiVRPTW(jumanji.Environment):
     """`VRPTW(config)` as a `jumanji.Environment` observed with (k1, k2) (default: the
-    config's buffers K1, K2)."""
+    config's buffers K1, K2).
+
+    Example:
+        ```python
+        import jax
+        from jaxvrp import EnvConfig
+        from jaxvrp.jumanji_env import JumanjiVRPTW
+
+        env = JumanjiVRPTW(EnvConfig(num_customers=20, num_vehicles=4), k1=3, k2=10)
+        state, timestep = jax.jit(env.reset)(jax.random.key(0))
+        state, timestep = jax.jit(env.step)(state, 0)  # slot 0: the depot
+        ```
+    """
 
     def __init__(self, config: EnvConfig, k1: int | None = None, k2: int | None = None):
+        """The environment of `config`, every episode observed with (k1, k2).
+
+        Args:
+            config: the instance distribution and the static buffers (`EnvConfig`).
+            k1: other vehicles observed, 0 <= k1 <= K1 (default K1, `config.max_k1` or
+                M-1).
+            k2: customers observed, 1 <= k2 <= K2 (default K2, `config.max_k2` or N).
+
+        Raises:
+            ValueError: k1 or k2 outside its range.
+        """
         self.config = config
         self.env = VRPTW(config)
         self.k1 = config.K1 if k1 is None else k1
@@ -63,6 +95,15 @@ class JumanjiVRPTW(jumanji.Environment):
         return f"JumanjiVRPTW(N={c.num_customers}, M={c.num_vehicles}, k1={self.k1}, k2={self.k2})"
 
     def reset(self, key: jax.Array):
+        """Starts an episode on a freshly generated instance (`VRPTW.reset`).
+
+        Returns the pair (state, timestep): the `JumanjiState` and Jumanji's first
+        `TimeStep` (`restart`: reward 0, discount 1), whose observation is the first
+        acting vehicle's view and whose `extras["invalid_action"]` is False.
+
+        Args:
+            key: a PRNG key; split into the instance's key and the one the state keeps.
+        """
         key, sub = jax.random.split(key)
         state, ts = self.env.reset(sub, self.k1, self.k2)
         return JumanjiState(state, key, ts.observation), restart(
@@ -70,6 +111,20 @@ class JumanjiVRPTW(jumanji.Environment):
         )
 
     def step(self, state: JumanjiState, action: jax.Array):
+        """Executes one decision of the acting vehicle (`VRPTW.step`).
+
+        Returns the pair (state, timestep): the next `JumanjiState` (its key unchanged)
+        and Jumanji's `TimeStep`, with the step's reward (float32), a `transition`
+        (discount 1) while the episode goes on or a `termination` (discount 0) on its
+        last step, the next acting vehicle's observation and `extras["invalid_action"]`.
+
+        Args:
+            state: the current `JumanjiState`.
+            action: an int32 scalar, a slot of the observation's `action_mask`: 0 = the
+                depot, i = the i-th observed customer. A slot outside the mask is
+                executed as the depot, with no penalty, and flagged in
+                `extras["invalid_action"]`.
+        """
         node = slot_to_node(state.observation, jnp.asarray(action, jnp.int32))
         env_state, ts = self.env.step(state.env_state, node)
         reward = jnp.asarray(ts.reward, jnp.float32)
@@ -83,6 +138,10 @@ class JumanjiVRPTW(jumanji.Environment):
 
     @cached_property
     def observation_spec(self) -> specs.Spec[Observation]:
+        """The spec of jaxvrp's `Observation`, one entry per field, with the config's
+        buffer sizes K1, K2 (a smaller k leaves slots empty): features float32,
+        `customer_nodes` in 0..N and `vehicle_ids`, `vehicle` in 0..M-1 (int32), the
+        masks bool."""
         k1, k2 = self.config.K1, self.config.K2
         f32, i32 = jnp.float32, jnp.int32
         n, m = self.config.num_customers, self.config.num_vehicles
@@ -103,8 +162,12 @@ class JumanjiVRPTW(jumanji.Environment):
 
     @cached_property
     def action_spec(self) -> specs.DiscreteArray:
+        """A discrete action over the 1 + K2 slots of the action mask (int32): slot 0 the
+        depot, slot i the i-th observed customer."""
         return specs.DiscreteArray(1 + self.config.K2, jnp.int32, "action")
 
     @cached_property
     def reward_spec(self) -> specs.Array:
+        """A float32 scalar: +price per customer served on time, -penalty per late visit
+        or expired customer, as credited during the step."""
         return specs.Array((), jnp.float32, "reward")

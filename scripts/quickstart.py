@@ -2,11 +2,12 @@
 customers, starting from the expert's parameters with a learning rate that decays to 0
 (cosine), and compare them with the hand-written heuristics on the same fixed
 instances (greedy decoding, 95% confidence intervals). Writes the runs, a results table
-and the training plots under --out (default `quickstart/`). About 5 minutes on a
-2-core CPU (docs/getting-started.md gives the figures of three seeds); rerunning it
-continues (or reuses) the runs already there.
+and the training plots under --out (default `quickstart/`). It takes about 5 minutes on
+a 2-core CPU (the measured run: docs/getting-started.md); rerunning it continues (or
+reuses) the runs already there.
 
     python scripts/quickstart.py [--out DIR] [--expert-iterations N] [--po-iterations N]
+        [--instances N] [--seed S]
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ def _check(ok: bool, field: str, allowed: str, value: object) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
-    """Static settings of a PO-VRPTW environment (paper Tables I and II, SPEC section 1).
+    """Static settings of a PO-VRPTW environment (the paper's Tables I and II).
 
     Everything here fixes array shapes or instance distributions, so it is hashable
     and never traced. Invalid values raise `ValueError` naming the field and its
@@ -41,8 +41,8 @@ class EnvConfig:
         `None` means N.
       num_customers_range: (lo, hi) with 1 <= lo <= hi <= N: `generate` draws each
         instance's own number of customers n ~ U(lo, hi) inside the buffers of N
-        (customers n+1..N are padding, absent from the episode; SPEC section 1,
-        "Per-instance sizes"); `None` means n = N.
+        (customers n+1..N are padding, absent from the episode; `jaxvrp.env.padding`);
+        `None` means n = N.
       num_vehicles_range: (lo, hi) with 1 <= lo <= hi <= M: each instance's own number
         of vehicles m ~ U(lo, hi) (vehicles m..M-1 absent); `None` means m = M.
       fleet_ratio_range: (lo, hi) with 0 < lo <= hi: each instance's fleet follows its
@@ -143,18 +143,18 @@ class EnvConfig:
         return self.num_customers + 1
 
     @property
-    def K1(self) -> int:  # noqa: N802 - the spec's name
+    def K1(self) -> int:  # noqa: N802 - the name the docs use
         """Static size of the vehicle-neighbour buffer."""
         return self.num_vehicles - 1 if self.max_k1 is None else self.max_k1
 
     @property
-    def K2(self) -> int:  # noqa: N802 - the spec's name
+    def K2(self) -> int:  # noqa: N802 - the name the docs use
         """Static size of the customer-neighbour buffer."""
         return self.num_customers if self.max_k2 is None else self.max_k2
 
     @property
     def max_steps(self) -> int:
-        """Worst-case number of decisions in an episode (SPEC section 2, item 6).
+        """Worst-case number of decisions in an episode (the bound `rollout` runs to).
 
         N visits + at most N returns to the depot (each follows a visit) + per vehicle
         at most one wait at the depot per distinct positive reveal time, plus one finish.

@@ -1,6 +1,6 @@
 """Public constants of the environment: customer status codes and the depot node."""
 
-# Customer status codes (SPEC section 2). Stored as int32 in `State.status`.
+# Customer status codes (public, stable). Stored as int32 in `State.status`.
 HIDDEN = 0  # a dynamic request not yet revealed (reveal time > now)
 PENDING = 1  # revealed and waiting for a vehicle
 SERVED = 2  # visited by its due time: +price

@@ -1,4 +1,5 @@
-"""The PO-VRPTW environment: a pure, jit-able discrete-event simulation (SPEC section 2)."""
+"""The PO-VRPTW environment: a pure, jit-able discrete-event simulation (its rules: the
+environment page of the docs)."""
 
 from __future__ import annotations
 
@@ -67,7 +68,7 @@ class VRPTW:
     # ------------------------------------------------------------------ public API
 
     def generate(self, key: jax.Array) -> Instance:
-        """A random instance (SPEC section 1). Consumes `key`."""
+        """A random instance of `config` (`generate_instance`). Consumes `key`."""
         return generate_instance(self.config, key)
 
     def reset(self, key: jax.Array, k1, k2) -> tuple[State, TimeStep]:
@@ -197,7 +198,7 @@ class VRPTW:
     # ------------------------------------------------------------------ dynamics
 
     def _execute(self, state: State, node: jax.Array) -> tuple[State, jax.Array, jax.Array]:
-        """Applies `node` for the acting vehicle (SPEC section 2, items 3 and 4).
+        """Applies `node` for the acting vehicle (rules 3 and 4 of the dynamics).
 
         Returns the state, the action's reward and whether `node` was allowed (a node
         outside the action mask is executed as the depot)."""
@@ -263,7 +264,7 @@ class VRPTW:
 
     def _advance(self, state: State) -> tuple[State, jax.Array]:
         """Moves to the next decision: acting vehicle, clock, reveals, expiries, end
-        (SPEC section 2, items 1, 2 and 5). Returns the state and the penalties."""
+        (rules 1, 2 and 5 of the dynamics). Returns the state and the penalties."""
         cfg = self.config
         inst = state.instance
         # A vehicle is done once its availability reaches H, so active ones are finite.

@@ -1,4 +1,5 @@
-"""Random instances from the paper's Tables I and II (SPEC section 1)."""
+"""Random instances from the paper's Tables I and II (the distributions: the environment
+page of the docs)."""
 
 from __future__ import annotations
 

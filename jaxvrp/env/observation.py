@@ -1,4 +1,5 @@
-"""The k-nearest observation of the acting vehicle (SPEC section 3).
+"""The k-nearest observation of the acting vehicle: its k2 nearest PENDING customers and
+k1 nearest other vehicles.
 
 The k nearest of C candidates (by squared distance, ties to the lower index) are chosen
 by one of two methods, picked statically from C and the number of slots S

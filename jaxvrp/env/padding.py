@@ -1,4 +1,4 @@
-"""Per-instance problem sizes inside static buffers (SPEC section 1, "Per-instance sizes").
+"""Per-instance problem sizes inside static buffers.
 
 An `Instance` may hold fewer customers n <= N and fewer vehicles m <= M than its arrays:
 `Instance.num_customers` = n and `Instance.num_vehicles` = m (int32 scalars; None means

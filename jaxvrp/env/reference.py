@@ -1,4 +1,4 @@
-"""Plain-NumPy reference of the routing dynamics (SPEC sections 2 and 3), for parity tests.
+"""Plain-NumPy reference of the routing dynamics and the observation, for parity tests.
 
 This module is an independent, deliberately slow re-implementation of the environment:
 one instance, Python loops, float64 arithmetic, mutable state. Tests drive it side by
@@ -64,8 +64,9 @@ class ReferenceEnv:
       last_reward: float, the reward of the latest `reset` or `step`.
       last_invalid: bool, whether the latest `step`'s action was invalid.
 
-    Dynamics (SPEC section 2). The advance, run by `reset` and after every executed
-    action, is, in order:
+    Dynamics (the environment page of the docs). The advance, run by `reset` and after
+    every executed action, is, in order:
+
       1. if some vehicle is not done, the acting vehicle becomes the not-done vehicle
          with the smallest availability time (ties: lowest index) and the clock moves to
          max(clock, its availability); if every vehicle is done, clock and acting
@@ -74,7 +75,9 @@ class ReferenceEnv:
          customer with due < t (strict) becomes EXPIRED, reward -penalty each;
       5. the episode ends if every vehicle is done or no customer is HIDDEN or PENDING;
          then every HIDDEN or PENDING customer becomes EXPIRED, reward -penalty each.
+
     An action (3, 4) of acting vehicle v at time t, at node i:
+
       - customer node j: arrival = t + dist(i, j) / speed[v, j]. If arrival <= due:
         SERVED, +price, available at max(arrival, ready) + service; otherwise LATE,
         -penalty, available at arrival. Either way the vehicle is then at node j.
@@ -85,12 +88,14 @@ class ReferenceEnv:
         advance revealed the others); otherwise the vehicle is done and its availability
         is left unchanged.
       - then, whatever the action, the vehicle is done if its availability is >= H.
+
     A node is valid iff it is 0 or one of the customer nodes in the acting vehicle's
     observation with the env's (k1, k2). Anything else (a customer outside the
     observation, not PENDING, a node outside 0..N, a non-integer) is executed as the
     depot, with no penalty, and flagged invalid.
 
-    Decisions where the SPEC leaves room:
+    Decisions where the rules leave room:
+
       - `step` before `reset` raises RuntimeError; `reset` may be called again and
         restarts the episode from time 0.
       - `step` after the end is a no-op returning (observation, 0.0, True, False); the
@@ -311,7 +316,7 @@ class ReferenceEnv:
         self.last_invalid = False
 
     def _advance(self) -> float:
-        """SPEC 2 items 1, 2, 5: pick the next acting vehicle, reveal, expire, maybe end.
+        """Rules 1, 2, 5 of the dynamics: pick the next acting vehicle, reveal, expire, maybe end.
 
         Returns the reward credited (expiries and end penalties, all <= 0).
         """
@@ -350,7 +355,7 @@ class ReferenceEnv:
         return reward
 
     def _execute(self, node: int) -> float:
-        """SPEC 2 item 3: the acting vehicle goes to `node` (already validated).
+        """Rule 3 of the dynamics: the acting vehicle goes to `node` (already validated).
 
         Returns the action's reward (+price, -penalty or 0).
         """

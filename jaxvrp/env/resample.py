@@ -4,7 +4,7 @@ plans on, `jaxvrp.eval.lookahead`).
 At `state.time` the state holds two kinds of facts no vehicle has: the speed of every
 leg not yet driven (a leg is a (vehicle, destination node) pair, `Instance.speed`) and
 the attributes of every HIDDEN customer (a dynamic request not yet revealed). Both are
-redrawn here from the generator's distributions (SPEC section 1), given what is known:
+redrawn here from the generator's distributions (`generate_instance`), given what is known:
 
 - Speeds. Every (vehicle, node) leg the vehicle has not driven (`State.visited_by`,
   `State.returned` record the driven ones) gets a fresh N(V f_m, speed_std^2) draw

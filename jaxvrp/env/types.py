@@ -15,7 +15,7 @@ from flax import struct
 
 @struct.dataclass
 class Instance:
-    """One routing problem: everything sampled by `VRPTW.generate` (SPEC section 1)."""
+    """One routing problem: everything sampled by `VRPTW.generate`."""
 
     depot_xy: jax.Array  # [2] float32, km
     customer_xy: jax.Array  # [N, 2] float32, km
@@ -26,7 +26,7 @@ class Instance:
     price: jax.Array  # [N] float32: reward r_j of an on-time visit
     reveal: jax.Array  # [N] float32, minutes: reveal time a_j (0 = known at the start)
     speed: jax.Array  # [M, N+1] float32, km/min: speed of vehicle m towards node n
-    # Per-instance sizes inside the static buffers (SPEC section 1, "Per-instance sizes"):
+    # Per-instance sizes inside the static buffers (`jaxvrp.env.padding`):
     # customers 1..n and vehicles 0..m-1 take part; the rest are padding, absent from the
     # episode (their data is never read). None means the whole buffer (n = N, m = M).
     num_customers: jax.Array | None = None  # [] int32: n, 1 <= n <= N
@@ -35,7 +35,7 @@ class Instance:
 
 @struct.dataclass
 class State:
-    """Environment state between two decisions (SPEC section 2)."""
+    """Environment state between two decisions."""
 
     instance: Instance
     time: jax.Array  # [] float32, minutes: the clock, never decreasing
@@ -57,7 +57,7 @@ class State:
 
 @struct.dataclass
 class Observation:
-    """What the acting vehicle sees (SPEC section 3); unfilled slots are zero / masked.
+    """What the acting vehicle sees; unfilled slots are zero / masked.
 
     Features are in physical units relative to the acting vehicle's node and to now.
     `customer_features[i]` = (dx, dy, dist, ready - t, due - t, service, has_tw, price)

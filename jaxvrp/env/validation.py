@@ -2,7 +2,7 @@
 
 `VRPTW.init` runs them on a concrete instance (eagerly, outside `jit`) and checks only
 the shapes and the sizes of a traced one, since nothing can be raised inside `jit`. There
-the values are taken as given (SPEC section 2 has no rule for an impossible instance),
+the values are taken as given (the dynamics have no rule for an impossible instance),
 and what holds is what the rules guarantee for any input: the episode ends within
 `EnvConfig.max_steps` decisions with a finite total reward within the bounds of rule 5
 ([-n, n] at price and penalty 1). A NaN or infinite time or coordinate, or a speed
@@ -65,7 +65,7 @@ def validate_instance(config: EnvConfig, instance: Instance) -> None:
     `instance_shapes`, sizes in their buffers, every float finite, travel speeds > 0,
     due times <= the horizon, service times >= 0. Windows that are already over (a due
     time before the ready time or before 0) and reveal times at or past the horizon are
-    valid: SPEC section 2 says what happens to those customers (they expire, or never
+    valid: the dynamics say what happens to those customers (they expire, or never
     appear). Outside `jit` only (a traced instance raises `ValueError` too);
     `VRPTW.init` calls it on concrete instances. Reads only the present customers and
     vehicles."""

@@ -9,6 +9,7 @@ heuristic solver stopped after a time limit, so its value is a *reference* (a fe
 hindsight plan, usually near the optimum), not a proven upper bound.
 
 The model, per instance (all of PyVRP's data are integers: times in 1/100 minute):
+
 - one depot, N optional clients; a client's prize is `price + penalty` (visiting it on
   time instead of leaving it to expire gains both), scaled by 10^6 so that one more
   client always outweighs the distance term, which only breaks ties;

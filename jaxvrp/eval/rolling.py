@@ -11,6 +11,7 @@ afresh.
 
 The model of one re-plan (PyVRP's data are integers: times in 1/100 minute, relative to
 now):
+
 - locations: the depot, each planned vehicle's current position, each known customer;
 - one vehicle type per vehicle, starting at its own position no earlier than its
   availability time and ending at the depot, where returns cost nothing (the episode

@@ -18,7 +18,7 @@ def _check_model(ok: bool, field: str, allowed: str, value: object) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    """Static settings of the policy / critic network (SPEC section 4), passed whole.
+    """Static settings of the policy / critic network, passed whole.
 
     Attributes:
       variant: "transformer" (masked self-attention over the observed token set at every

@@ -1,10 +1,10 @@
 """Network inputs: observation features scaled to O(1), split the way each variant uses them.
 
-Every input is read from the acting vehicle's observation (SPEC section 3), so nothing
-unobserved can reach a policy through here. Lengths are divided by `grid_size`, times by
-`horizon`, prices by `price` (when positive). Two derived customer features help a
-linear read-out see time-window feasibility: the slack `due - t - dist / V` and the
-wait `max(ready - t - dist / V, 0)`, with V the mean speed.
+Every input is read from the acting vehicle's observation (the environment page of the
+docs), so nothing unobserved can reach a policy through here. Lengths are divided by
+`grid_size`, times by `horizon`, prices by `price` (when positive). Two derived customer
+features help a linear read-out see time-window feasibility: the slack
+`due - t - dist / V` and the wait `max(ready - t - dist / V, 0)`, with V the mean speed.
 
 For the `fast` variant a customer's features are split into a static part, fixed for
 the whole episode and independent of the acting vehicle (service, window flag, price,

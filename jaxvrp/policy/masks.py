@@ -4,8 +4,9 @@ observation with the depot guard, and the node-order mask of the observed custom
 The depot guard (`ModelConfig.depot_guard`, on by default): a vehicle at the depot may
 not pick the depot while one of the customers it observes can still be reached before its
 due time at the mean speed V. In a static instance "depot while at the depot" ends the
-vehicle's day (SPEC section 2, rule 3); without the guard a PO policy retired up to 73%
-of its fleet at t = 0 with work in sight at N = 1,000 (benchmarks/scale_retirement.py).
+vehicle's day (rule 3 of the dynamics, on the environment page of the docs); without the
+guard a PO policy retired up to 73% of its fleet at t = 0 with work in sight at
+N = 1,000 (benchmarks/scale_retirement.py).
 It reads the observation only (the depot's distance, each slot's distance and due time
 relative to now), so it keeps a PO policy's decisions within what the vehicle sees.
 The environment's rule 3 and the heuristics are unchanged: the guard is the policy's.

@@ -1,12 +1,13 @@
 """The learned policy as plain functions: parameters in, logits and value out.
 
-`make_policy(model_config, env_config, key) -> (params, apply)` is the contract of SPEC
-section 7: `apply(params, observation) -> (logits [1+K2], value [])` is a pure function of
+`make_policy(model_config, env_config, key) -> (params, apply)` is the stable public
+contract: `apply(params, observation) -> (logits [1+K2], value [])` is a pure function of
 ONE observation (vmap it for batches); callers need no Flax. `PolicyModel` exposes the
 rest: the per-episode cache of the `fast` variant and rollout policies that sample or
 decode greedily.
 
-One architecture, three roles (SPEC section 4):
+One architecture, three roles:
+
 - PO policy: `apply(params, timestep.observation)` (the acting vehicle's k-NN view);
 - FO expert: `apply(expert_params, env.observe_full(state))`, its own parameter set;
 - centralized critic: the value of `apply(params, env.observe_full(state))`. With
@@ -110,7 +111,7 @@ class PolicyModel:
         `valid` [B, T] (default: all) marking the live decisions. With
         `critic_observations` [B, T, ...] (another view of the same states), the values
         are those of the centralized critic on that view, computed in the same pass as
-        the logits (stage 2 of SPEC section 5).
+        the logits (training stage 2, MACOPO / MAPG).
 
         Either view may be given as the recorded states instead (`Trajectory.state`,
         [B, T, ...] without their instance): each decision then reads the FO view of its
@@ -308,7 +309,7 @@ def make_policy(
     model_config: ModelConfig, env_config: EnvConfig, key: jax.Array
 ) -> tuple[Params, Callable[[Params, Observation], tuple[jax.Array, jax.Array]]]:
     """(params, apply) for `env_config`: `apply(params, observation) -> (logits [1+K2],
-    value [])`, pure and single-observation (SPEC section 7). Consumes `key`."""
+    value [])`, pure and single-observation (the stable public contract). Consumes `key`."""
     model = PolicyModel.create(model_config, env_config)
     return model.init(key), model.apply
 

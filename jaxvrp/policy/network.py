@@ -1,4 +1,4 @@
-"""The policy / critic network over observations, either variant (SPEC section 4):
+"""The policy / critic network over observations, either variant (`fast`, `transformer`):
 `PolicyNetwork`, and `EpisodeCache`, what the `fast` variant computes once per episode.
 
 Single-episode modules (`jax.vmap` them for batches). Both variants read only what
@@ -8,6 +8,7 @@ weighs exactly 0 and nothing it holds can reach the output. The logits carry
 `jaxvrp.policy.masks.action_mask`: the observation's, with the depot guard.
 
 A `fast` decision runs one of two passes, by the observation's buffer:
+
 - over its own slots (`jaxvrp.policy.slots`; K2 < N, a PO view): the cached rows of the
   observed customers are gathered, so its cost does not grow with N;
 - over every customer in node order (`jaxvrp.policy.nodes`; K2 = N, the FO view of the
@@ -53,7 +54,7 @@ class EpisodeCache:
 class PolicyNetwork(nn.Module):
     """Policy (pointer) head and value head over observations, either variant.
 
-    `__call__(obs)` needs nothing but the observation (the SPEC section 7 contract);
+    `__call__(obs)` needs nothing but the observation (the public `apply` contract);
     `encode(instance)` + `decode(cache, obs)` is the same function of the observation
     for `fast`, with the per-customer part computed once per episode (for `transformer`
     there is nothing to cache and `decode` is `__call__`). With `share_value=False` the

@@ -44,7 +44,7 @@ def _check(ok: bool, field: str, allowed: str, value: object) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """One training stage (SPEC section 5), passed whole to `make_train`.
+    """One training stage, passed whole to `make_train`.
 
     Attributes:
       stage: "expert" (stage 1: actor and critic on the FO view), "macopo" (stage 2:
@@ -105,7 +105,8 @@ class TrainConfig:
         J = beta1 (target_divergence - sg(E[D])) (paper eq. 19).
       target_divergence: H-bar of eq. 19.
       divergence: the D that beta1 holds against its target: "kl" = KL(mu~ || pi)
-        (default; see SPEC section 5) or "cross_entropy" = H(mu~ || pi), the literal
+        (default: the cross-entropy can never fall below the expert's own entropy, so a
+        target below it could never be met) or "cross_entropy" = H(mu~ || pi), the literal
         eq. 19. The policy's loss uses H(mu~ || pi) either way (the same gradient).
       k1_range, k2_range: (lo, hi) of the per-instance k1 and k2, each drawn uniformly
         from lo..hi (stage 2; the expert always sees k1 = M-1, k2 = N). None = the
@@ -251,7 +252,7 @@ class TrainConfig:
 
     @classmethod
     def preset(cls, name: str, stage: str = "expert", **overrides) -> TrainConfig:
-        """`paper` (the paper's hyper-parameters, SPEC section 5) or `cpu` (a small model,
+        """`paper` (the paper's hyper-parameters) or `cpu` (a small model,
         width 64, that trains a stage at N = 50 in about 20 to 30 minutes on a 2-core
         CPU), with overrides."""
         if name == "paper":

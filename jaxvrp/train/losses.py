@@ -1,4 +1,4 @@
-"""Pure losses of both training stages (SPEC section 5), each `(loss, metrics)` of arrays.
+"""Pure losses of both training stages (FO expert; MACOPO / MAPG), each `(loss, metrics)`.
 
 Arrays are per decision with the time axis last: [T] for one episode or [B, T] for a
 batch (any leading axes); action-slot axes come after it ([..., T, A]). Every mean is

@@ -1,7 +1,7 @@
 """The training stages as pure functions: one iteration is a rollout of the sampling
 policy (the shared `rollout`), the frozen expert's forward (MACOPO), the forward and
 backward of the loss through `PolicyModel.apply_batch`, and the optimiser updates of
-the parameters and of log beta1 (SPEC section 5).
+the parameters and of log beta1 (the losses: the Training page of the docs).
 
 - stage 1 (`expert`): the actor and the critic on the FO view. Its episodes run with
   k = (M-1, N) and the expert acts on the FO view in node order (`VRPTW.observe_nodes`);
