@@ -1,7 +1,7 @@
 """The documentation quotes the code's defaults, and points nowhere outside the repository.
 
-Pure Python and quick: the config modules are loaded without the `jaxvrp` package's
-`__init__` (which may import JAX), and the pages are read as text. Each test names the
+Pure Python and quick: the config modules import no JAX, and the pages are read as
+text. Each test names the
 page and the statement it reads, so a default changed in the code fails here until the
 page says the new value.
 """
@@ -9,10 +9,8 @@ page says the new value.
 from __future__ import annotations
 
 import ast
-import importlib
 import json
 import re
-import sys
 import types
 from functools import cache
 from pathlib import Path
@@ -26,32 +24,17 @@ PAGES = sorted([*(ROOT / p for p in TOP), *(ROOT / "docs").rglob("*.md")])
 
 @cache
 def configs() -> types.SimpleNamespace:
-    """TrainConfig, ModelConfig, EnvConfig and SweepConfig from their modules, which need
-    nothing but the standard library. If `jaxvrp` is not imported yet, its subpackages
-    are stand-ins for the time of the import (so no `__init__` runs) and are removed
-    after it, so that a later `import jaxvrp` is the real one."""
-    names = ["jaxvrp.train.config", "jaxvrp.eval.config"]
-    if "jaxvrp" in sys.modules:
-        modules = [importlib.import_module(n) for n in names]
-    else:
-        before = set(sys.modules)
-        for package in ("jaxvrp", "jaxvrp.env", "jaxvrp.policy", "jaxvrp.train", "jaxvrp.eval"):
-            stub = types.ModuleType(package)
-            stub.__path__ = [str(ROOT.joinpath(*package.split(".")))]
-            sys.modules[package] = stub
-        try:
-            modules = [importlib.import_module(n) for n in names]
-        finally:
-            for name in set(sys.modules) - before:
-                if name == "jaxvrp" or name.startswith("jaxvrp."):
-                    del sys.modules[name]
-    train, sweep = modules
+    """TrainConfig, ModelConfig, EnvConfig and SweepConfig: pure-Python modules (the
+    package's names load lazily, so nothing here imports JAX)."""
+    from jaxvrp.env.config import EnvConfig
+    from jaxvrp.eval.config import SweepConfig
+    from jaxvrp.policy.config import ModelConfig
+    from jaxvrp.train.config import TrainConfig
+
     return types.SimpleNamespace(
-        TrainConfig=train.TrainConfig,
-        ModelConfig=train.ModelConfig,
-        EnvConfig=train.EnvConfig,
-        SweepConfig=sweep.SweepConfig,
-    )
+        TrainConfig=TrainConfig, ModelConfig=ModelConfig, EnvConfig=EnvConfig,
+        SweepConfig=SweepConfig,
+    )  # fmt: skip
 
 
 def text(relative: str) -> str:
