@@ -50,6 +50,24 @@ import jax  # noqa: E402
 # first, with the host's threads as before. GPU / TPU platforms are not affected.
 jax.config.update("jax_num_cpu_devices", int(os.environ.get("JAXVRP_TEST_CPU_DEVICES", "2")))
 
+# XLA's persistent compilation cache, one per test session, in a temporary directory that
+# the xdist workers share (made by the first process, passed on in the environment,
+# removed at its exit): a program that two workers, or two tests' own jits, compile alike
+# is compiled once and loaded after. JAXVRP_TEST_XLA_CACHE names another directory (kept),
+# or "off".
+_cache = os.environ.get("JAXVRP_TEST_XLA_CACHE", "")
+if not _cache:
+    import atexit
+    import shutil
+    import tempfile
+
+    _cache = os.environ["JAXVRP_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="jaxvrp-xla-")
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
+if _cache.lower() != "off":
+    jax.config.update("jax_compilation_cache_dir", _cache)
+    # programs that compile in under 0.3 s are faster to compile again than to store
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.3)
+
 import jax.numpy as jnp  # noqa: E402
 import pytest  # noqa: E402
 

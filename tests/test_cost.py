@@ -10,21 +10,26 @@ import pytest
 from jaxvrp import VRPTW, EnvConfig, ModelConfig, PolicyModel
 from jaxvrp.policy.cost import ProgramCost, entry_kernels, policy_flops, program_cost, xla_flops
 
+# One xdist worker runs this module (pyproject: --dist loadgroup): its module fixtures and
+# cached programs are built once, not once per worker.
+pytestmark = pytest.mark.xdist_group("cost")
+
 
 def test_flops_are_counted_and_fast_is_cheaper_per_decision():
     a, b = jnp.ones((8, 16)), jnp.ones((16, 4))
     assert xla_flops(lambda x, y: x @ y, a, b) == pytest.approx(2 * 8 * 16 * 4, rel=0.01)
     env_cfg = EnvConfig(num_customers=10, num_vehicles=3)
     fast = PolicyModel.create(ModelConfig.small(variant="fast"), env_cfg)
-    out = policy_flops(fast, fast.init(jax.random.key(35)))
+    out = policy_flops(fast, jax.jit(fast.init)(jax.random.key(35)))
     assert set(out) == {"apply_po", "apply_fo", "decision_po", "decision_fo", "episode_cache"}
     assert all(v > 0 for v in out.values())
     # The transformer has nothing to cache: a decision costs a whole `apply`.
     tf = PolicyModel.create(ModelConfig.small(variant="transformer"), env_cfg)
     env = VRPTW(env_cfg)
-    state, _ = env.reset(jax.random.key(36), 2, 10)
-    assert tf.init_cache(tf.init(jax.random.key(35)), state.instance) is None
-    tf_fo = xla_flops(tf.apply, tf.init(jax.random.key(35)), env.observe_full(state))
+    state, _ = jax.jit(env.reset, static_argnums=(1, 2))(jax.random.key(36), 2, 10)
+    tf_params = jax.jit(tf.init)(jax.random.key(35))
+    assert tf.init_cache(tf_params, state.instance) is None
+    tf_fo = xla_flops(tf.apply, tf_params, jax.jit(env.observe_full)(state))
     assert out["decision_fo"] < tf_fo / 3
 
 

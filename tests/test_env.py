@@ -218,11 +218,12 @@ def test_init_rejects_k_out_of_range(tiny_env, tiny_instance, k1, k2, match):
 
 @pytest.mark.parametrize("dynamic_ratio", [0.0, 0.5])
 def test_jit_equals_no_jit(dynamic_ratio):
-    config = EnvConfig(num_customers=10, num_vehicles=3, dynamic_ratio=dynamic_ratio)
+    # (N = 6 of which k2 = 4 in view, 3 vehicles: the episode op by op is the slow side)
+    config = EnvConfig(num_customers=6, num_vehicles=3, dynamic_ratio=dynamic_ratio)
     env = VRPTW(config)
     inst = env.generate(jax.random.key(3))
-    eager = env.init(inst, 1, 6)
-    jitted = jax.jit(env.init)(inst, 1, 6)
+    eager = env.init(inst, 1, 4)
+    jitted = jax.jit(env.init)(inst, 1, 4)
     step = jax.jit(env.step)
     rng = np.random.default_rng(0)
     for _ in range(config.max_steps):
@@ -251,9 +252,10 @@ def test_step_and_init_compile_once(tiny_env, tiny_instance):
 
 def test_reset_is_deterministic_in_the_key():
     env = VRPTW(EnvConfig(num_customers=8, num_vehicles=3))
-    a = env.reset(jax.random.key(5), 2, 8)
-    b = env.reset(jax.random.key(5), 2, 8)
-    c = env.reset(jax.random.key(6), 2, 8)
+    reset = jax.jit(env.reset, static_argnums=(1, 2))
+    a = reset(jax.random.key(5), 2, 8)
+    b = reset(jax.random.key(5), 2, 8)
+    c = reset(jax.random.key(6), 2, 8)
     chex.assert_trees_all_equal(a, b)
     assert not np.array_equal(a[0].instance.customer_xy, c[0].instance.customer_xy)
 
@@ -272,7 +274,7 @@ def test_batch_of_512_and_finite_observations():
 @pytest.mark.parametrize(("n", "m", "dynamic_ratio"), [(1, 1, 0.0), (3, 1, 1.0), (1, 4, 0.0)])
 def test_smallest_sizes_run_to_the_end(n, m, dynamic_ratio):
     env = VRPTW(EnvConfig(num_customers=n, num_vehicles=m, dynamic_ratio=dynamic_ratio))
-    state, ts = env.reset(jax.random.key(0), 0, 1)
+    state, ts = jax.jit(env.reset, static_argnums=(1, 2))(jax.random.key(0), 0, 1)
     chex.assert_shape(ts.observation.vehicle_ids, (m - 1,))
     step = jax.jit(env.step)
     for _ in range(env.max_steps):

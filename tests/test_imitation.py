@@ -4,6 +4,8 @@ brings the student's choices toward the teacher's."""
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,6 +23,10 @@ from jaxvrp.train.imitation import (
     slot_in_view,
 )
 
+# One xdist worker runs this module (pyproject: --dist loadgroup): its module fixtures and
+# cached programs are built once, not once per worker.
+pytestmark = pytest.mark.xdist_group("imitation")
+
 CONFIG = EnvConfig(num_customers=8, num_vehicles=2)
 EPISODES = 16
 K2_PO = 3  # the PO student's view: 3 of the 8 customers
@@ -30,7 +36,8 @@ K2_PO = 3  # the PO student's view: 3 of the 8 customers
 def setup():
     env = VRPTW(CONFIG)
     model = PolicyModel.create(ModelConfig.small(), CONFIG)
-    student_params, teacher_params = model.init(jax.random.key(0)), model.init(jax.random.key(1))
+    init = jax.jit(model.init)
+    student_params, teacher_params = init(jax.random.key(0)), init(jax.random.key(1))
     student = ModelPolicy(model, student_params, view="fo", greedy=True)
     teacher = ModelPolicy(model, teacher_params, view="fo", greedy=True)
     instances = fixed_instances(CONFIG, EPISODES, 3)
@@ -55,11 +62,17 @@ def choices(setup):
     return choose
 
 
+@functools.cache
+def _evaluator(env, model):
+    """The greedy FO policy of a parameter set played on instances, jitted once."""
+    return jax.jit(make_evaluator(env, lambda p: ModelPolicy(model, p, view="fo", greedy=True)))
+
+
 def _own_rewards(env, model, params, instances):
-    run = make_evaluator(env, lambda p: ModelPolicy(model, p, view="fo", greedy=True))
     k1 = jnp.full((EPISODES,), CONFIG.num_vehicles - 1, jnp.int32)
     k2 = jnp.full((EPISODES,), CONFIG.num_customers, jnp.int32)
-    return np.asarray(jax.jit(run)(params, jax.random.key(0), instances, k1, k2)["reward"])
+    run = _evaluator(env, model)
+    return np.asarray(run(params, jax.random.key(0), instances, k1, k2)["reward"])
 
 
 def test_labelling_plays_the_student_and_labels_each_state_with_the_teachers_choice(setup, choices):

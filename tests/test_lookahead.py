@@ -5,6 +5,7 @@ generator's distributions, and no decision depends on the true unknowns."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +28,10 @@ from jaxvrp.env.generator import sample_speeds
 from jaxvrp.env.resample import driven_legs
 from jaxvrp.eval.grid import fixed_instances
 
+# One xdist worker runs this module (pyproject: --dist loadgroup): its module fixtures and
+# cached programs are built once, not once per worker.
+pytestmark = pytest.mark.xdist_group("lookahead")
+
 # Dynamic requests, a heterogeneous fleet and padded instances in one config.
 DYNAMIC = EnvConfig(
     num_customers=8,
@@ -43,16 +48,20 @@ BATCH = 8
 
 def _play(env, instances, steps, policy, k2):
     """The states [B] after each of `steps` decisions of `policy`, with (node, was at) per step."""
-    state, ts = jax.vmap(env.init, in_axes=(0, None, None))(instances, 2, k2)
-    step = jax.jit(jax.vmap(env.step))
-    decide = jax.jit(jax.vmap(lambda s, t: policy(None, s, t, None)[0]))
-    states, moves = [], []
-    for _ in range(steps):
-        node = decide(state, ts)
+    state, ts = jax.jit(jax.vmap(lambda i: env.init(i, 2, k2)))(instances)
+
+    @jax.jit
+    def decide_and_step(state, ts):
+        node = jax.vmap(lambda s, t: policy(None, s, t, None)[0])(state, ts)
         acting = state.vehicle
         was_at = state.vehicle_node[jnp.arange(BATCH), acting]
-        state, ts = step(state, node)
-        moves.append((acting, was_at, state.vehicle_node[jnp.arange(BATCH), acting], state))
+        state, ts = jax.vmap(env.step)(state, node)
+        return state, ts, (acting, was_at, state.vehicle_node[jnp.arange(BATCH), acting])
+
+    states, moves = [], []
+    for _ in range(steps):
+        state, ts, (acting, was_at, now_at) = decide_and_step(state, ts)
+        moves.append((acting, was_at, now_at, state))
         states.append((state, ts))
     return states, moves
 
@@ -60,9 +69,15 @@ def _play(env, instances, steps, policy, k2):
 @pytest.fixture(scope="module")
 def dynamic_states():
     env = VRPTW(DYNAMIC)
-    instances = jax.vmap(env.generate)(jax.random.split(jax.random.key(5), BATCH))
+    instances = jax.jit(jax.vmap(env.generate))(jax.random.split(jax.random.key(5), BATCH))
     states, moves = _play(env, instances, 14, make_earliest_due_feasible(DYNAMIC), 8)
     return env, states, moves
+
+
+@functools.cache
+def perturbed(env):
+    """`_unknowns_perturbed` over a batch of states [B] and keys [B], jitted."""
+    return jax.jit(jax.vmap(lambda s, k: _unknowns_perturbed(env, s, k)))
 
 
 def _unknowns_perturbed(env, state, key):
@@ -178,9 +193,7 @@ def test_two_states_that_differ_only_in_the_unknowns_resample_alike(dynamic_stat
     env, states, _ = dynamic_states
     resample = jax.jit(jax.vmap(lambda s, k: resample_unknown(env, s, k)))
     for i, (state, _) in enumerate(states[1::3]):
-        other = jax.vmap(lambda s, k: _unknowns_perturbed(env, s, k))(
-            state, jax.random.split(jax.random.key(100 + i), BATCH)
-        )
+        other = perturbed(env)(state, jax.random.split(jax.random.key(100 + i), BATCH))
         assert not np.array_equal(other.instance.speed, state.instance.speed)
         keys = jax.random.split(jax.random.key(i), BATCH)
         same = jax.tree.map(np.array_equal, resample(state, keys), resample(other, keys))
@@ -210,7 +223,7 @@ def test_lookahead_rejects_bad_settings():
                          ({"candidates": True}, "candidates")]:  # fmt: skip
         with pytest.raises(ValueError, match=name):
             make_lookahead_policy(env, rule, **kwargs)
-    state, ts = env.reset(jax.random.key(0), 1, 8)
+    state, ts = jax.eval_shape(lambda key: env.reset(key, 1, 8), jax.random.key(0))  # shapes
     with pytest.raises(ValueError, match="depth needs a base policy whose info holds 'value'"):
         jax.eval_shape(
             make_lookahead_policy(env, rule, 2, 2, depth=3), jax.random.key(0), state, ts, None
@@ -233,6 +246,7 @@ def exact_episodes():
             state, ts = jax.vmap(env.init, in_axes=(0, None, None))(instances, 1, 8)
             final, _, traj = rollout(env, policy, jax.random.key(0), state, ts)
             out[name] = (final.total_reward, traj)
+        out["action_mask"] = ts.observation.action_mask  # the first decision's
         return out
 
     return env, instances, play(instances)
@@ -246,9 +260,8 @@ def test_lookahead_scores_the_bases_own_episode_and_never_does_worse_without_noi
     # (no noise, no requests to come) it scores the rule's own episode.
     np.testing.assert_allclose(traj.info["returns"][:, 0, 0], rule_reward, rtol=0, atol=1e-5)
     # Every valid action is a candidate (the depot and each PENDING customer in view).
-    state, ts = jax.vmap(env.init, in_axes=(0, None, None))(instances, 1, 8)
     np.testing.assert_array_equal(
-        np.isfinite(traj.info["returns"][:, 0]).sum(-1), ts.observation.action_mask.sum(-1)
+        np.isfinite(traj.info["returns"][:, 0]).sum(-1), out["action_mask"].sum(-1)
     )
     # The rollout algorithm's improvement, exact when the futures are the true one.
     assert np.all(reward >= rule_reward - 1e-5) and np.any(reward > rule_reward)
@@ -260,9 +273,12 @@ def test_lookahead_over_a_learned_policy_ranks_by_its_logits_and_ignores_the_unk
     env, states, _ = dynamic_states
     model_env = dataclasses.replace(DYNAMIC, num_customers_range=None, num_vehicles_range=None)
     model = PolicyModel.create(ModelConfig.small(), model_env)
-    params = model.init(jax.random.key(0))
+    params = jax.jit(model.init)(jax.random.key(0))
     base = make_greedy_policy(model, params, view="fo")
     rule = make_earliest_due_feasible(DYNAMIC)
+    base_decide = jax.jit(  # the base policy's own decision, its info
+        lambda keys, state, ts: jax.vmap(base)(keys, state, ts, base.init_carry(state))[1]
+    )
     for name, b in (("learned", base), ("rule", rule)):
         policy = make_lookahead_policy(env, b, scenarios=3, candidates=3)
         carry_of = policy.init_carry
@@ -273,17 +289,13 @@ def test_lookahead_over_a_learned_policy_ranks_by_its_logits_and_ignores_the_unk
             return jax.vmap(policy)(keys, state, ts, carry_of(state))[:2]
 
         for i, (state, ts) in enumerate(states[1:12:3]):
-            other = jax.vmap(lambda s, k: _unknowns_perturbed(env, s, k))(
-                state, jax.random.split(jax.random.key(50 + i), BATCH)
-            )
+            other = perturbed(env)(state, jax.random.split(jax.random.key(50 + i), BATCH))
             node, info = decide(jax.random.key(i), state, ts)
             node2, info2 = decide(jax.random.key(i), other, ts)
             np.testing.assert_array_equal(node, node2, err_msg=name)
             np.testing.assert_array_equal(info["returns"], info2["returns"], err_msg=name)
             if name == "learned":  # candidates: the base's three most likely, its choice first
-                _, base_info, _ = jax.vmap(base)(
-                    jax.random.split(jax.random.key(0), BATCH), state, ts, base.init_carry(state)
-                )
+                base_info = base_decide(jax.random.split(jax.random.key(0), BATCH), state, ts)
                 top = np.argsort(-np.asarray(base_info["logits"]), axis=-1, kind="stable")[:, :3]
                 expect = np.take_along_axis(np.asarray(base_info["nodes"]), top, -1)
                 ok = (

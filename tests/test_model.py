@@ -30,6 +30,10 @@ from jaxvrp import (
 from jaxvrp.policy.masks import action_mask
 from jaxvrp.policy.model import sample_slot, slot_nodes
 
+# One xdist worker runs this module (pyproject: --dist loadgroup): its module fixtures and
+# cached programs are built once, not once per worker.
+pytestmark = pytest.mark.xdist_group("model")
+
 ENV = EnvConfig(num_customers=12, num_vehicles=4, max_k1=2, max_k2=6, dynamic_ratio=0.5)
 
 
@@ -47,19 +51,40 @@ CASES = [("fast", True), ("transformer", True)]
 def model_params(request):
     variant, share = request.param
     model = PolicyModel.create(ModelConfig.small(variant=variant, share_value=share), ENV)
-    return model, model.init(jax.random.key(0))
+    return model, jax.jit(model.init)(jax.random.key(0))
 
 
 @pytest.fixture(scope="module", params=["fast", "transformer"])
 def shared_model(request):
     """One model per variant (shared trunk), for the tests that compile rollouts."""
     model = PolicyModel.create(ModelConfig.small(variant=request.param), ENV)
-    return model, model.init(jax.random.key(0))
+    return model, jax.jit(model.init)(jax.random.key(0))
 
 
 def allowed(model: PolicyModel, obs) -> jax.Array:
     """[1+K2] bool: the slots the model may choose (the depot guard applied)."""
     return action_mask(obs, model.env_config.mean_speed, model.model_config.depot_guard)
+
+
+@functools.cache
+def _env_fns(config: EnvConfig):
+    """`reset`, `observe` (k1, k2 static) and `observe_full` of VRPTW(config), jitted
+    (one program each, not op by op)."""
+    env = VRPTW(config)
+    static = dict(static_argnums=(1, 2))
+    return jax.jit(env.reset, **static), jax.jit(env.observe, **static), jax.jit(env.observe_full)
+
+
+def reset(env: VRPTW, seed: int, k1: int = K1, k2: int = K2):
+    return _env_fns(env.config)[0](jax.random.key(seed), k1, k2)
+
+
+def observe(env: VRPTW, state, k1: int, k2: int):
+    return _env_fns(env.config)[1](state, k1, k2)
+
+
+def observe_full(env: VRPTW, state):
+    return _env_fns(env.config)[2](state)
 
 
 @functools.cache
@@ -74,7 +99,7 @@ def _episode_fns(config: EnvConfig):
 
         return jax.lax.scan(body, (state, ts), None, length=steps)[0]
 
-    return jax.jit(env.reset, static_argnums=(1, 2)), jax.jit(advance, static_argnums=2)
+    return _env_fns(config)[0], jax.jit(advance, static_argnums=2)
 
 
 def mid_episode(env: VRPTW, seed: int, k1: int = K1, k2: int = K2, steps: int = 6):
@@ -161,8 +186,8 @@ def test_make_policy_contract():
     assert isinstance(params, dict)
     assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(params))
     env = VRPTW(ENV)
-    _, ts = env.reset(jax.random.key(2), K1, K2)
-    logits, value = apply(params, ts.observation)
+    _, ts = reset(env, 2)
+    logits, value = jax.jit(apply)(params, ts.observation)
     chex.assert_shape(logits, (1 + ENV.K2,))
     chex.assert_shape(value, ())
     assert logits.dtype == jnp.float32 and value.dtype == jnp.float32
@@ -176,12 +201,12 @@ def test_make_policy_contract():
 def test_shapes_single_and_batch_512(shared_model, jit):
     model, params = shared_model
     env = VRPTW(ENV)
-    state, ts = env.reset(jax.random.key(3), K1, K2)
+    state, ts = reset(env, 3)
     apply = jax.jit(model.apply) if jit else model.apply
     logits, value = apply(params, ts.observation)
     chex.assert_shape(logits, (1 + ENV.K2,))
     chex.assert_shape(value, ())
-    logits_fo, _ = apply(params, env.observe_full(state))
+    logits_fo, _ = apply(params, observe_full(env, state))
     chex.assert_shape(logits_fo, (1 + ENV.num_customers,))
     if not jit:
         return  # batch 512 compiled only: op-by-op it takes long and proves nothing more
@@ -215,8 +240,8 @@ def test_jit_equals_no_jit(model_params):
 def test_apply_traces_once(model_params):
     model, params = model_params
     env = VRPTW(ENV)
-    _, ts1 = env.reset(jax.random.key(6), K1, K2)
-    _, ts2 = env.reset(jax.random.key(7), K1, K2)
+    _, ts1 = reset(env, 6)
+    _, ts2 = reset(env, 7)
     chex.clear_trace_counter()
     apply = jax.jit(chex.assert_max_traces(model.apply, n=1))
     apply(params, ts1.observation)
@@ -232,14 +257,15 @@ def test_params_survive_the_librarys_checkpoint_files(model_params, tmp_path):
 
     model, params = model_params
     env = VRPTW(ENV)
-    _, ts = env.reset(jax.random.key(8), K1, K2)
-    ref = model.apply(params, ts.observation)
+    _, ts = reset(env, 8)
+    apply = jitted(model)[0]
+    ref = apply(params, ts.observation)
     stage = Stage.create(TrainConfig(model=model.model_config, env=ENV, batch_size=2))
-    state = stage.init(jax.random.key(3), params)
+    state = jax.jit(stage.init)(jax.random.key(3), params)
     ckpt.save_checkpoint(tmp_path, state)
     restored = ckpt.restore_checkpoint(tmp_path, jax.eval_shape(lambda: state))
     chex.assert_trees_all_equal(restored, state)
-    chex.assert_trees_all_equal(model.apply(restored.params, ts.observation), ref)
+    chex.assert_trees_all_equal(apply(restored.params, ts.observation), ref)
 
 
 def test_masked_slots_get_zero_probability_and_clipped_logits(model_params):
@@ -257,9 +283,9 @@ def test_masked_slots_get_zero_probability_and_clipped_logits(model_params):
 
 
 def _only_depot_state(env: VRPTW, seed: int):
-    state, _ = env.reset(jax.random.key(seed), K1, K2)
+    state, _ = reset(env, seed)
     state = state.replace(status=jnp.full_like(state.status, SERVED))
-    return state, env.observe(state, K1, K2)
+    return state, observe(env, state, K1, K2)
 
 
 def test_gradients_finite_under_masks_and_when_only_the_depot_is_valid(model_params):
@@ -271,8 +297,8 @@ def test_gradients_finite_under_masks_and_when_only_the_depot_is_valid(model_par
     state, ts = mid_episode(env, 10)
     depot_state, depot_obs = _only_depot_state(env, 11)
     assert bool(depot_obs.action_mask[0]) and not bool(jnp.any(depot_obs.action_mask[1:]))
-    no_vehicles = env.observe(state, 0, K2)
-    alone = env.observe(depot_state, 0, K2)  # nothing but the depot to attend to
+    no_vehicles = observe(env, state, 0, K2)
+    alone = observe(env, depot_state, 0, K2)  # nothing but the depot to attend to
     assert not bool(jnp.any(no_vehicles.vehicle_mask)) and bool(jnp.any(no_vehicles.customer_mask))
     assert not bool(jnp.any(alone.vehicle_mask) or jnp.any(alone.customer_mask))
     masked = alone.replace(action_mask=jnp.zeros_like(alone.action_mask))
@@ -333,7 +359,7 @@ def test_padding_slot_contents_do_not_change_the_output(model_params):
     model, params = model_params
     env = VRPTW(ENV)
     state, _ = mid_episode(env, 12)
-    obs = env.observe(state, 1, K2)  # one of two vehicle slots filled
+    obs = observe(env, state, 1, K2)  # one of two vehicle slots filled
     assert not bool(jnp.all(obs.customer_mask)) and not bool(jnp.all(obs.vehicle_mask))
     noise = jax.random.uniform(
         jax.random.key(13), obs.customer_features.shape, minval=-50, maxval=50
@@ -370,7 +396,7 @@ def test_padding_slots_equal_a_sliced_buffer(model_params):
     k1, k2 = int(state.k1), int(state.k2)
     filled = int(jnp.sum(ts.observation.customer_mask))
     small_env = VRPTW(EnvConfig(**{**ENV.__dict__, "max_k1": k1, "max_k2": k2}))
-    small_obs = small_env.observe(state, k1, k2)
+    small_obs = observe(small_env, state, k1, k2)
     assert small_obs.customer_mask.shape == (k2,)
     big = both_paths(model, params, state, ts.observation)
     small = both_paths(model, params, state, small_obs)
@@ -388,7 +414,7 @@ def _unobserved_pending(state, obs):
 def _assert_same_view(env, a, b):
     """Precondition of a leak test: the change is outside the acting vehicle's view."""
     chex.assert_trees_all_equal(
-        env.observe(a, int(a.k1), int(a.k2)), env.observe(b, int(b.k1), int(b.k2))
+        observe(env, a, int(a.k1), int(a.k2)), observe(env, b, int(b.k1), int(b.k2))
     )
 
 
@@ -415,7 +441,7 @@ def test_unobserved_customers_and_vehicles_leave_po_logits_bit_identical(model_p
         for j in _unobserved_pending(state, obs)[:2] + hidden[:1]:
             inst = state.instance
             pos = node_xy = inst.customer_xy[j - 1]
-            here = env.observe_full(state).self_features[:2]
+            here = observe_full(env, state).self_features[:2]
             far = jnp.clip(here + 2.0 * (node_xy - here), 0, ENV.grid_size)  # farther away
             variants += [
                 _changed_customer(state, j, customer_xy=far),
@@ -436,7 +462,7 @@ def test_unobserved_customers_and_vehicles_leave_po_logits_bit_identical(model_p
         for changed in variants:
             _assert_same_view(env, state, changed)
             # The cache is rebuilt from the changed instance: it holds the change.
-            view = env.observe(changed, K1, K2)
+            view = observe(env, changed, K1, K2)
             out = both_paths(model, params, changed, view)
             chex.assert_trees_all_equal(out, ref)
             pairs.append(((state, obs), (changed, view)))
@@ -473,7 +499,7 @@ def test_observed_customers_and_vehicles_change_the_logits(model_params):
         _changed_customer(state, j, service=float(state.instance.service[j - 1]) + 7.0),
         state.replace(vehicle_avail=state.vehicle_avail.at[v].add(60.0)),
     ]:
-        out = both_paths(model, params, changed, env.observe(changed, K1, K2))
+        out = both_paths(model, params, changed, observe(env, changed, K1, K2))
         for (l_ref, _), (l_new, _) in zip(ref, out, strict=True):
             assert not bool(jnp.all(l_ref == l_new))
 
@@ -516,7 +542,7 @@ def test_cached_and_episode_paths_equal_apply(model_params):
     state, ts = mid_episode(env, 27)
     _, later = mid_episode(env, 27, steps=9)
     episode = jax.jit(model.apply_episode)
-    for obs, other in [(ts.observation, later.observation), (env.observe_full(state), None)]:
+    for obs, other in [(ts.observation, later.observation), (observe_full(env, state), None)]:
         (la, va), (lc, vc) = both_paths(model, params, state, obs)
         np.testing.assert_allclose(lc, la, rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(vc, va, rtol=1e-5, atol=1e-5)
@@ -524,7 +550,7 @@ def test_cached_and_episode_paths_equal_apply(model_params):
         other = obs if other is None else other
         stacked = jax.tree.map(lambda a, b: jnp.stack([a, b]), obs, other)
         le, ve = episode(params, state.instance, stacked)
-        lb, vb = model.apply(params, other)
+        lb, vb = jitted(model)[0](params, other)
         np.testing.assert_allclose(le, np.stack([la, lb]), rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(ve, np.stack([va, vb]), rtol=1e-5, atol=1e-5)
 
@@ -592,7 +618,12 @@ def test_episode_and_batch_paths_equal_apply_and_skip_ended_chunks(shared_model)
     def pair(p):
         return model.apply_batch(p, states.instance, obs, live, critic_observations=traj.state)
 
-    logits, values = jax.jit(pair)(params)
+    def loss(p):  # its gradient (below), and its outputs, from one program
+        logits, values = pair(p)
+        logp = jnp.take_along_axis(jax.nn.log_softmax(logits), traj.info["slot"][..., None], -1)
+        return jnp.sum(jnp.where(live, values - logp[..., 0], 0.0)), (logits, values)
+
+    (_, (logits, values)), grads = jax.jit(jax.value_and_grad(loss, has_aux=True))(params)
     live_np = np.asarray(live)
     np.testing.assert_allclose(logits[live_np], per_step[0][live_np], rtol=1e-4, atol=5e-5)
     np.testing.assert_allclose(values[live_np], per_step_full[1][live_np], rtol=1e-4, atol=5e-5)
@@ -620,46 +651,40 @@ def test_episode_and_batch_paths_equal_apply_and_skip_ended_chunks(shared_model)
     lse = jax.nn.logsumexp(node_logits, axis=-1)
     np.testing.assert_allclose(log_all[live_np], lse[live_np], rtol=1e-5, atol=1e-5)
 
-    def loss(p):
-        logits, values = pair(p)
-        logp = jnp.take_along_axis(jax.nn.log_softmax(logits), traj.info["slot"][..., None], -1)
-        return jnp.sum(jnp.where(live, values - logp[..., 0], 0.0))
-
-    grads = jax.jit(jax.grad(loss))(params)
     chex.assert_tree_all_finite(grads)
     assert sum(float(jnp.sum(g**2)) for g in jax.tree.leaves(grads)) > 0
 
 
 def test_unshared_critic_has_its_own_trunk():
     model = PolicyModel.create(ModelConfig.small(variant="fast", share_value=False), ENV)
-    params = model.init(jax.random.key(29))
+    shared = PolicyModel.create(ModelConfig.small(variant="fast"), ENV)
+    params, p_shared = jax.jit(lambda k: (model.init(k), shared.init(k)))(jax.random.key(29))
     assert set(params) == {"actor", "critic", "value_head"}
+    assert set(p_shared) == {"actor", "value_head"}
     env = VRPTW(ENV)
     state, ts = mid_episode(env, 30)
-    obs = env.observe_full(state)
-    g_value = jax.jit(jax.grad(lambda p: model.apply(p, obs)[1]))(params)
-    g_logit = jax.jit(
-        jax.grad(lambda p: jnp.sum(jnp.where(obs.action_mask, model.apply(p, obs)[0], 0)))
-    )(params)
-    assert all(bool(jnp.all(g == 0)) for g in jax.tree.leaves(g_value["actor"]))
-    assert all(bool(jnp.all(g == 0)) for g in jax.tree.leaves(g_logit["critic"]))
+    obs = jax.jit(env.observe_full)(state)
     # Stage 2 in one pass with the critic's own trunk: PO logits, the critic's FO value.
     instances = jax.tree.map(lambda x: x[None], state.instance)  # B = 1, T = 1
     po, fo = jax.tree.map(lambda x: x[None, None], (ts.observation, obs))
 
-    def pair(p):
-        return model.apply_batch(p, instances, po, critic_observations=fo)
+    @jax.jit
+    def run(params, p_shared):  # one program: the gradients and both passes
+        g_value = jax.grad(lambda p: model.apply(p, obs)[1])(params)
+        g_logit = jax.grad(
+            lambda p: jnp.sum(jnp.where(obs.action_mask, model.apply(p, obs)[0], 0))
+        )(params)
+        pair = model.apply_batch(params, instances, po, critic_observations=fo)
+        applied = (model.apply(params, ts.observation)[0], model.apply(params, obs)[1])
+        g_shared = jax.grad(lambda p: shared.apply(p, obs)[1])(p_shared)
+        return g_value, g_logit, pair, applied, g_shared
 
-    logits, values = jax.jit(pair)(params)
-    np.testing.assert_allclose(
-        logits[0, 0], model.apply(params, ts.observation)[0], rtol=1e-5, atol=1e-5
-    )
-    np.testing.assert_allclose(values[0, 0], model.apply(params, obs)[1], rtol=1e-5, atol=1e-5)
-    shared = PolicyModel.create(ModelConfig.small(variant="fast"), ENV)
-    p_shared = shared.init(jax.random.key(29))
-    assert set(p_shared) == {"actor", "value_head"}
-    g_value = jax.jit(jax.grad(lambda p: shared.apply(p, obs)[1]))(p_shared)
-    assert any(bool(jnp.any(g != 0)) for g in jax.tree.leaves(g_value["actor"]))
+    g_value, g_logit, (logits, values), (po_logits, fo_value), g_shared = run(params, p_shared)
+    assert all(bool(jnp.all(g == 0)) for g in jax.tree.leaves(g_value["actor"]))
+    assert all(bool(jnp.all(g == 0)) for g in jax.tree.leaves(g_logit["critic"]))
+    np.testing.assert_allclose(logits[0, 0], po_logits, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(values[0, 0], fo_value, rtol=1e-5, atol=1e-5)
+    assert any(bool(jnp.any(g != 0)) for g in jax.tree.leaves(g_shared["actor"]))
 
 
 def test_greedy_rollout_takes_the_argmax_and_fo_view_sees_every_customer(shared_model):
@@ -730,7 +755,7 @@ def test_sample_slot_follows_the_distribution_and_never_picks_masked_slots():
 
 def test_slot_nodes_maps_slots_to_nodes():
     env = VRPTW(ENV)
-    _, ts = env.reset(jax.random.key(34), K1, K2)
+    _, ts = reset(env, 34)
     nodes = slot_nodes(ts.observation)
     assert int(nodes[0]) == 0
     np.testing.assert_array_equal(nodes[1:], ts.observation.customer_nodes)

@@ -21,6 +21,10 @@ from jaxvrp.env.reference import ReferenceEnv
 from jaxvrp.env.rollout import episode_outcomes
 from jaxvrp.eval import View, sweep_instances
 
+# One xdist worker runs this module (pyproject: --dist loadgroup): its module fixtures and
+# cached programs are built once, not once per worker.
+pytestmark = pytest.mark.xdist_group("padding")
+
 SMALL = EnvConfig(num_customers=9, num_vehicles=3, dynamic_ratio=0.5, speed_factors=(0.6, 1.0, 1.5))
 BIG = EnvConfig(num_customers=14, num_vehicles=5, dynamic_ratio=0.5)  # the buffers
 TOL = dict(rtol=1e-5, atol=1e-4)

@@ -28,6 +28,10 @@ from jaxvrp.train import TrainConfig, make_train, read_metrics
 from jaxvrp.train import checkpoint as ckpt
 from jaxvrp.train.stages import Stage
 
+# One xdist worker runs this module (pyproject: --dist loadgroup): its module fixtures and
+# cached programs are built once, not once per worker.
+pytestmark = pytest.mark.xdist_group("parallel")
+
 ENV = EnvConfig(num_customers=6, num_vehicles=3)
 MODEL = ModelConfig(variant="fast", num_layers=1, embed_dim=8, ff_dim=8, num_heads=2)
 BASE = dict(env=ENV, model=MODEL, batch_size=8, target_divergence=0.1, k2_range=(2, 4))

@@ -27,6 +27,10 @@ import pytest
 from jaxvrp import VRPTW, EnvConfig, Instance
 from jaxvrp.env.reference import ReferenceEnv
 
+# One xdist worker runs this module (pyproject: --dist loadgroup): each configuration's
+# programs (below) are compiled once, not once per worker.
+pytestmark = pytest.mark.xdist_group("parity")
+
 FLOAT_STATE = dict(rtol=1e-5, atol=0.0)
 FLOAT_OBS = dict(rtol=1e-5, atol=1e-4)
 STEPS_PAST_END = 3

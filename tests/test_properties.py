@@ -37,6 +37,10 @@ from jaxvrp import (
     rollout,
 )
 
+# One xdist worker runs this module (pyproject: --dist loadgroup): its module fixtures and
+# cached programs are built once, not once per worker.
+pytestmark = pytest.mark.xdist_group("properties")
+
 BATCH = 4
 CONFIGS = {
     "static": EnvConfig(num_customers=8, num_vehicles=3),

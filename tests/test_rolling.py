@@ -19,6 +19,10 @@ from jaxvrp.env.rollout import episode_outcomes
 from jaxvrp.eval import ROLLING, View, sweep_instances
 from jaxvrp.eval.rolling import RollingHorizonPolicy, replan_stats, reset_replan_stats
 
+# One xdist worker runs this module (pyproject: --dist loadgroup): its module fixtures and
+# cached programs are built once, not once per worker.
+pytestmark = pytest.mark.xdist_group("rolling")
+
 # One vehicle at the depot (50, 50). Customer 1 is near (10 km) but opens only at 100;
 # customer 2 is 30 km away and due at 40. Both are served only by going to 2 first
 # (arrive 30, leave 40, reach 1 at 71.6, wait to 100); going to 1 first waits there until
@@ -44,11 +48,14 @@ def episodes():
     view, the FO view) and k2 = 1 (the nearest only)."""
     env = VRPTW(TWO)
     policy = RollingHorizonPolicy(TWO, view="po", time_limit=1.0, max_iterations=50)
-    instances = jax.tree.map(lambda x: jnp.stack([x, x]), two_windows())
-    states, timesteps = jax.vmap(env.init)(instances, jnp.array([0, 0]), jnp.array([3, 1]))
-    final, _, traj = jax.jit(lambda k, s, t: rollout(env, policy, k, s, t))(
-        jax.random.key(0), states, timesteps
-    )
+
+    @jax.jit
+    def play(key, instance):
+        instances = jax.tree.map(lambda x: jnp.stack([x, x]), instance)
+        states, timesteps = jax.vmap(env.init)(instances, jnp.array([0, 0]), jnp.array([3, 1]))
+        return rollout(env, policy, key, states, timesteps)
+
+    final, _, traj = play(jax.random.key(0), two_windows())
     return jax.device_get((final, traj))
 
 
@@ -57,12 +64,17 @@ def test_rolling_horizon_plans_ahead_where_the_nearest_rule_does_not():
     assert traj.action[0, 0] == 2, "the re-plan should start with the urgent far customer"
     assert float(final.total_reward[0]) == 3.0 and not traj.invalid_action[0].any()
     env = VRPTW(TWO)
-    state, ts = env.init(two_windows(), 0, 3)
-    node, _, _ = make_nearest_feasible(TWO)(None, state, ts, None)
-    assert int(node) == 1  # the rule the re-plan beats here
     # The FO variant re-plans on observe_full: the same plan as the full PO view.
     fo = RollingHorizonPolicy(TWO, view="fo", time_limit=1.0, max_iterations=50)
-    assert int(fo(None, state, ts)[0]) == 2
+
+    @jax.jit
+    def first_choices(instance):  # the rule's and the FO re-plan's, at the start
+        state, ts = env.init(instance, 0, 3)
+        return make_nearest_feasible(TWO)(None, state, ts, None)[0], fo(None, state, ts)[0]
+
+    node, planned = first_choices(two_windows())
+    assert int(node) == 1  # the rule the re-plan beats here
+    assert int(planned) == 2
 
 
 def test_rolling_horizon_po_view_plans_only_what_the_vehicle_sees():
@@ -130,17 +142,23 @@ def test_padded_instances_plan_and_replay_as_the_unpadded_ones():
         EnvConfig(num_customers=6, num_vehicles=2),
         EnvConfig(num_customers=8, num_vehicles=3),
     )
-    plain = jax.vmap(VRPTW(small).generate)(jax.random.split(jax.random.key(9), 3))
-    padded = jax.vmap(lambda x: pad_instance(x, 8, 3, fill=3.0))(plain)
+    plain = jax.jit(jax.vmap(VRPTW(small).generate))(jax.random.split(jax.random.key(9), 3))
+    padded = jax.jit(jax.vmap(lambda x: pad_instance(x, 8, 3, fill=3.0)))(plain)
     scores = []
     for cfg, inst in ((small, plain), (big, padded)):
         env = VRPTW(cfg)
-        states, timesteps = jax.vmap(env.init)(inst, jnp.full(3, 1), jnp.full(3, 3))
-        row = []
-        for view in ("po", "fo"):
-            policy = RollingHorizonPolicy(cfg, view=view, time_limit=1.0, max_iterations=20)
-            out = episode_outcomes(*rollout(env, policy, jax.random.key(0), states, timesteps)[::2])
-            row.append(np.asarray(out["reward"]))
+
+        @jax.jit
+        def rewards(inst, env=env, cfg=cfg):  # both views' episodes in one program
+            states, timesteps = jax.vmap(env.init)(inst, jnp.full(3, 1), jnp.full(3, 3))
+            row = []
+            for view in ("po", "fo"):
+                policy = RollingHorizonPolicy(cfg, view=view, time_limit=1.0, max_iterations=20)
+                episodes = rollout(env, policy, jax.random.key(0), states, timesteps)[::2]
+                row.append(episode_outcomes(*episodes)["reward"])
+            return row
+
+        row = [np.asarray(r) for r in rewards(inst)]
         row.append(hindsight_reference(cfg, inst, 0.05, progress=False)["reward"])
         scores.append(row)
     for a, b in zip(*scores, strict=True):

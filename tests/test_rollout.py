@@ -22,6 +22,10 @@ from jaxvrp import (
 )
 from jaxvrp.env.heuristics import slot_to_node
 
+# One xdist worker runs this module (pyproject: --dist loadgroup): its module fixtures and
+# cached programs are built once, not once per worker.
+pytestmark = pytest.mark.xdist_group("rollout")
+
 CONFIG = EnvConfig(num_customers=10, num_vehicles=3, dynamic_ratio=0.3)
 ENV = VRPTW(CONFIG)
 

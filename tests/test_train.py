@@ -10,6 +10,7 @@ cache with the subprocesses of the kill-and-resume test.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import shutil
@@ -38,7 +39,7 @@ from jaxvrp import (
     rollout,
 )
 from jaxvrp.cli import build_parser, config_from_args, main
-from jaxvrp.train import TrainConfig, load_run, make_train, read_metrics
+from jaxvrp.train import TrainConfig, load_run, make_train, make_train_fn, read_metrics
 from jaxvrp.train import checkpoint as ckpt
 from jaxvrp.train.plots import plot_runs
 from jaxvrp.train.stages import Stage
@@ -71,12 +72,15 @@ def _config(args, out):
 
 @pytest.fixture(scope="module")
 def cache_dir(tmp_path_factory):
-    """XLA's persistent compilation cache, shared with the subprocesses below."""
+    """XLA's persistent compilation cache, shared with the subprocesses below: the
+    suite's own (conftest), else one for this module."""
+    if jax.config.jax_compilation_cache_dir:
+        yield Path(jax.config.jax_compilation_cache_dir)
+        return
     path = tmp_path_factory.mktemp("xla-cache")
-    before = jax.config.jax_compilation_cache_dir
     jax.config.update("jax_compilation_cache_dir", str(path))
     yield path
-    jax.config.update("jax_compilation_cache_dir", before)
+    jax.config.update("jax_compilation_cache_dir", None)
 
 
 @pytest.fixture(scope="module")
@@ -115,18 +119,17 @@ def eval_fns():
         )
         return final.total_reward.mean()
 
+    @functools.cache
     @jax.jit
-    def random():
-        final, _, _ = rollout(env, random_policy, jax.random.key(0), states, timesteps)
-        return final.total_reward.mean()
-
-    @jax.jit
-    def nearest():
+    def baselines():  # the random policy's and the nearest-feasible rule's, one program
         rule = make_nearest_feasible(env_config)
-        final, _, _ = rollout(env, rule, jax.random.key(0), states, timesteps)
-        return final.total_reward.mean()
+        rewards = []
+        for policy in (random_policy, rule):
+            final, _, _ = rollout(env, policy, jax.random.key(0), states, timesteps)
+            rewards.append(final.total_reward.mean())
+        return rewards
 
-    return greedy, random, nearest
+    return greedy, lambda: baselines()[0], lambda: baselines()[1]
 
 
 # ---------------------------------------------------------------- learning
@@ -320,17 +323,20 @@ def test_shared_rollouts_play_each_instance_k_times_under_the_map_symmetries():
     assert set(np.asarray(k2)) <= set(range(3, 7)) and set(np.asarray(k1)) == {M - 1}
     # the same day: a rule that reads distances only plays every image alike
     env = stage.env
-    states, timesteps = jax.vmap(env.init)(instances, k1, k2)
     rule = make_nearest_feasible(config.env)
-    final, _, traj = jax.jit(lambda s, t: rollout(env, rule, jax.random.key(0), s, t))(
-        states, timesteps
-    )
+
+    @jax.jit
+    def play(instances, k1, k2):
+        states, timesteps = jax.vmap(env.init)(instances, k1, k2)
+        return rollout(env, rule, jax.random.key(0), states, timesteps)
+
+    final, _, traj = play(instances, k1, k2)
     for i in range(2):
         rows = slice(8 * i, 8 * i + 8)
         assert len(set(np.asarray(final.total_reward[rows]))) == 1
         np.testing.assert_array_equal(traj.action[rows], traj.action[8 * i][None].repeat(8, 0))
     # one iteration trains on the K copies: finite, and the parameters move
-    state = stage.init(jax.random.key(2))
+    state = jax.jit(stage.init)(jax.random.key(2))
     before = jax.tree.map(np.asarray, state.params)
     new, metrics = jax.jit(stage.update)(state)
     assert all(np.isfinite(float(v)) for v in metrics.values())
@@ -399,11 +405,45 @@ def test_gradient_clipping_and_init_from_expert(expert_run):
     )
 
 
+def test_the_pure_train_function_vmapped_over_seeds_equals_the_runs_one_by_one(cache_dir, tmp_path):
+    # two seeds in one program (make_train_fn, vmapped) against the two chunked runs
+    # that Trainer.run plays from config.seed, one after the other: the same iteration
+    # body, so the same episodes, metrics and parameters (up to XLA's float rounding)
+    base = dataclasses.replace(
+        _config(EXPERT_ARGS, tmp_path / "x"), batch_size=8, iterations=3, chunk_iterations=3
+    )  # one chunk: one compiled program per side (the second run's from the cache)
+    train = make_train_fn(base)
+    states, metrics = jax.jit(jax.vmap(train))(jax.vmap(jax.random.key)(jnp.arange(2)))
+    assert metrics["reward"].shape == (2, 3)
+    chex.assert_trees_all_equal(states.iteration, jnp.array([3, 3], jnp.int32))
+    for seed in (0, 1):
+        out = tmp_path / f"seed{seed}"
+        final = make_train(dataclasses.replace(base, seed=seed)).run(out, progress=False)
+        one = jax.tree.map(lambda x, s=seed: x[s], states)
+        chex.assert_trees_all_close(one.params, final.params, rtol=1e-4, atol=1e-5)
+        np.testing.assert_array_equal(one.key, final.key)
+        rows = read_metrics(out)
+        for name in ("reward", "served", "decisions", "loss"):
+            np.testing.assert_allclose(
+                metrics[name][seed], [r[name] for r in rows], rtol=1e-4, atol=1e-5
+            )
+    assert not np.allclose(metrics["reward"][0], metrics["reward"][1])  # two seeds
+    with pytest.raises(ValueError, match="num_devices must be 1"):
+        make_train_fn(dataclasses.replace(base, num_devices=2, batch_size=8))
+
+
 # ---------------------------------------------------------------- resume
 
 
 def _cli(args, cache_dir, **kw):
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache_dir), "JAX_PLATFORMS": "cpu"}
+    # This process's device count (conftest), so that the subprocess compiles for the same
+    # topology and finds the programs this process compiled in the cache (the count
+    # is not part of the cache key; the topology is).
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        flags = f"{flags} --xla_force_host_platform_device_count={jax.device_count()}".strip()
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache_dir), "JAX_PLATFORMS": "cpu",
+           "XLA_FLAGS": flags}  # fmt: skip
     cmd = [sys.executable, "-m", "jaxvrp.cli", *args]
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **kw)
 
@@ -478,8 +518,9 @@ def test_a_two_device_run_killed_mid_run_resumes_on_one_device(expert_run, cache
     )
     copy = tmp_path / "continued-in-process"
     shutil.copytree(out, copy)
-    _resume([*args, "--num-devices", "1"], out, cache_dir, killed_at, prefix, config.iterations)
+    # in-process first: the resumed process then finds its program in the cache
     expected = make_train(config).run(copy, resume=True, progress=False)
+    _resume([*args, "--num-devices", "1"], out, cache_dir, killed_at, prefix, config.iterations)
     target = jax.eval_shape(make_train(config).init_state)
     chex.assert_trees_all_equal(ckpt.restore_checkpoint(out, target), expected)
     assert json.loads((out / ckpt.CONFIG_FILE).read_text())["num_devices"] == 1
@@ -732,11 +773,21 @@ def test_a_chunk_that_is_not_finite_stops_the_run_and_keeps_the_last_good_checkp
     trainer = make_train(longer)
     real = trainer.chunk_fn()
 
-    def poisoned(state, expert, length):  # the chunk, then parameters blown up
-        state, metrics = real(state, expert, length)
-        return state.replace(params=jax.tree.map(lambda x: x * jnp.inf, state.params)), metrics
+    class Poisoned:  # the compiled chunk, then its parameters blown up (the chunk's own
+        # program, the one the resume below compiles: loaded from XLA's cache there)
+        def lower(self, state, expert, length):
+            program = real.lower(state, expert, length)
+            return type("Lowered", (), {"compile": lambda _: poisoned(program.compile())})()
 
-    trainer.chunk_fn = lambda: jax.jit(poisoned, static_argnums=2)
+    def poisoned(chunk):
+        def run(state, expert):
+            state, metrics = chunk(state, expert)
+            params = jax.tree.map(lambda x: x * jnp.inf, state.params)
+            return state.replace(params=params), metrics
+
+        return run
+
+    trainer.chunk_fn = Poisoned
     with pytest.raises(FloatingPointError, match="iteration 50: the parameters are not finite"):
         trainer.run(run, resume=True, progress=False)
     assert ckpt.latest_iteration(run) == 40
@@ -766,8 +817,12 @@ def test_load_policy_gives_the_contract_for_every_stage(expert_run, macopo_run):
         env_config, params, apply = load_policy(run_dir)
         assert isinstance(env_config, EnvConfig) and env_config.K2 == k2
         env = VRPTW(env_config)
-        _, ts = jax.jit(env.reset, static_argnums=(1, 2))(jax.random.key(0), M - 1, k2)
-        logits, value = jax.jit(apply)(params, ts.observation)
+
+        @jax.jit
+        def first_decision(params, key, env=env, apply=apply, k2=k2):  # one program
+            return apply(params, env.reset(key, M - 1, k2)[1].observation)
+
+        logits, value = first_decision(params, jax.random.key(0))
         chex.assert_shape(logits, (1 + k2,))
         chex.assert_shape(value, ())
         chex.assert_tree_all_finite(value)
@@ -843,8 +898,8 @@ def test_shipped_policy_loads_by_name():
     env_config, params, apply = load_policy("cpu-expert")
     assert env_config.num_customers == 50 and env_config.K2 == 50
     env = VRPTW(env_config)
-    _, ts = jax.jit(env.reset, static_argnums=(1, 2))(jax.random.key(0), 9, 50)
-    logits, value = jax.jit(apply)(params, ts.observation)
+    first_decision = jax.jit(lambda p, key: apply(p, env.reset(key, 9, 50)[1].observation))
+    logits, value = first_decision(params, jax.random.key(0))
     chex.assert_shape(logits, (51,))
     chex.assert_tree_all_finite(value)
     with pytest.raises(ValueError, match="shipped: cpu-expert"):
