@@ -423,7 +423,8 @@ def test_jaxvrp_evaluate_has_one_option_per_sweep_config_field():
     assert sweep_config_from_args(parser.parse_args(["evaluate", "r", "--lookahead", "4:2"])) == (
         SweepConfig(lookahead=(4, 2))
     )
-    for bad, flag in [(["--views", "1-2"], "--views: "), (["--vehicles", "x"], "--vehicles: "),
+    for bad, flag in [(["--views", "1-2"], "--views: "),
+                      (["--num-vehicles", "x"], "--num-vehicles: "),
                       (["--lookahead", "4"], "--lookahead: ")]:  # fmt: skip
         with pytest.raises(ValueError, match=flag):  # the option named as it is typed
             sweep_config_from_args(parser.parse_args(["evaluate", "run", *bad]))
